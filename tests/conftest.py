@@ -3,7 +3,8 @@
 ``make_scene`` renders spheres and cuboids in front of a tilted background plane by exact
 ray intersection, for a random K, and returns a Uni6D ``(frame, target)`` sample whose every
 label is known analytically. The ``assert_*`` helpers check a (transformed) sample against
-that ground truth; import them with ``from conftest import make_scene, ...``.
+that ground truth; import them with ``from conftest import make_scene, ...``. ``FEW_PROPOSALS``
+holds the detector settings that keep the tests' small models fast.
 """
 
 from __future__ import annotations
@@ -27,6 +28,16 @@ from uni6d_tv.tv_tensors import ObjectCoordinates, RGBDFrame
 torch.set_num_threads(1)
 
 L = FRAME_LAYOUT
+
+# Few proposals and sampled RoIs for the tests' small detectors: the defaults (2000 proposals,
+# 512 RoIs) would cost most of their CPU time.
+FEW_PROPOSALS = dict(
+    rpn_pre_nms_top_n_train=100,
+    rpn_post_nms_top_n_train=50,
+    rpn_pre_nms_top_n_test=100,
+    rpn_post_nms_top_n_test=50,
+    box_batch_size_per_image=16,
+)
 
 
 @dataclass
@@ -140,29 +151,8 @@ def render(
     return depth, labels, coords
 
 
-def make_scene(
-    height: int = 64,
-    width: int = 80,
-    *,
-    seed: int = 0,
-    num_objects: int = 2,
-    hole_fraction: float = 0.02,
-    K: Optional[Tensor] = None,
-) -> Scene:
-    """A random analytic scene as a Uni6D sample.
-
-    Objects (spheres and randomly rotated cuboids, 0.6-1.2 m away) are laid out across the
-    image so each is visible; a tilted plane ~1.5 m away fills the background. RGB is
-    ``(u / (W-1), v / (H-1), 1)``: red and green tell where a pixel came from, and a blue
-    below 1 shows that interpolation blended in a fill value. ``hole_fraction`` of the pixels
-    lose their depth, as sensor dropouts do.
-
-    Returns:
-        Scene: the sample (``frame``, ``target`` with boxes, labels, masks, obj_coords,
-        rotations, translations, area, iscrowd, image_id) and its ground truth.
-    """
-    g = torch.Generator().manual_seed(seed)
-    K = random_intrinsics(height, width, g) if K is None else K.to(torch.float64)
+def _random_objects(height: int, width: int, K: Tensor, num_objects: int, g: torch.Generator) -> List[Primitive]:
+    """``num_objects`` spheres and cuboids with distinct labels, spread across the image."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     label_ids = (torch.randperm(20, generator=g)[:num_objects] + 1).tolist()
     objects = []
@@ -178,8 +168,45 @@ def make_scene(
         else:
             half = (extent * (0.6 + 0.4 * torch.rand(3, generator=g, dtype=torch.float64))).tolist()
             objects.append(Primitive("cuboid", tuple(half), random_rotation(g), t, label))
-    normal = torch.tensor([0.3 * (torch.rand((), generator=g) - 0.5), 0.3 * (torch.rand((), generator=g) - 0.5), 1.0])
-    plane = (normal.to(torch.float64) / normal.norm(), 1.5)
+    return objects
+
+
+def make_scene(
+    height: int = 64,
+    width: int = 80,
+    *,
+    seed: int = 0,
+    num_objects: int = 2,
+    hole_fraction: float = 0.02,
+    K: Optional[Tensor] = None,
+    objects: Optional[Sequence[Primitive]] = None,
+    plane: Optional[Tuple[Tensor, float]] = None,
+) -> Scene:
+    """A random analytic scene as a Uni6D sample.
+
+    Objects (spheres and randomly rotated cuboids, 0.6-1.2 m away) are laid out across the
+    image so each is visible; a tilted plane ~1.5 m away fills the background. RGB is
+    ``(u / (W-1), v / (H-1), 1)``: red and green tell where a pixel came from, and a blue
+    below 1 shows that interpolation blended in a fill value. ``hole_fraction`` of the pixels
+    lose their depth, as sensor dropouts do.
+
+    Args:
+        objects (Sequence[Primitive], optional): these objects (distinct labels) instead of
+            ``num_objects`` random ones.
+        plane (tuple[Tensor, float], optional): the background plane ``n . x = h``, a unit
+            normal ``[3]`` float64 and ``h`` in metres, instead of the random tilted one.
+
+    Returns:
+        Scene: the sample (``frame``, ``target`` with boxes, labels, masks, obj_coords,
+        rotations, translations, area, iscrowd, image_id) and its ground truth.
+    """
+    g = torch.Generator().manual_seed(seed)
+    K = random_intrinsics(height, width, g) if K is None else K.to(torch.float64)
+    objects = _random_objects(height, width, K, num_objects, g) if objects is None else list(objects)
+    if plane is None:
+        tilt = [0.3 * (torch.rand((), generator=g) - 0.5) for _ in range(2)]
+        normal = torch.tensor([*tilt, 1.0])
+        plane = (normal.to(torch.float64) / normal.norm(), 1.5)
     depth, label_map, coords = render(height, width, K, objects, plane=plane)
 
     holes = torch.rand(height, width, generator=g) < hole_fraction
@@ -197,13 +224,13 @@ def make_scene(
         "boxes": tv_tensors.BoundingBoxes(
             torch.tensor(boxes, dtype=torch.float32), format="XYXY", canvas_size=(height, width)
         ),
-        "labels": torch.tensor(label_ids, dtype=torch.int64),
+        "labels": torch.tensor([o.label for o in objects], dtype=torch.int64),
         "masks": tv_tensors.Mask(masks),
         "obj_coords": ObjectCoordinates(coords.to(torch.float32)),
         "rotations": torch.stack([o.R for o in objects]).to(torch.float32),
         "translations": torch.stack([o.t for o in objects]).to(torch.float32),
         "area": masks.flatten(1).sum(1).to(torch.float32),
-        "iscrowd": torch.zeros(num_objects, dtype=torch.int64),
+        "iscrowd": torch.zeros(len(objects), dtype=torch.int64),
         "image_id": seed,
     }
     return Scene(frame=frame, target=target, K=K, depth=depth, label_map=label_map, objects=objects)

@@ -19,6 +19,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.ops import MultiScaleRoIAlign
 
+from conftest import FEW_PROPOSALS
 from uni6d_tv.engine import CHECKPOINT_NAME, LOG_NAME, TrainConfig, collate_fn, fit, load_checkpoint, train_one_epoch
 
 
@@ -45,11 +46,7 @@ def tiny_maskrcnn(seed: int = 0) -> MaskRCNN:
         mask_head=MaskRCNNHeads(width, (width,), 1),
         mask_predictor=MaskRCNNPredictor(width, width, 3),
         rpn_batch_size_per_image=32,
-        box_batch_size_per_image=16,
-        rpn_pre_nms_top_n_train=100,
-        rpn_post_nms_top_n_train=50,
-        rpn_pre_nms_top_n_test=100,
-        rpn_post_nms_top_n_test=50,
+        **FEW_PROPOSALS,
     )
 
 

@@ -1,7 +1,7 @@
 """The Uni6D model end to end: training losses, validation, eval outputs, checkpoints, builders.
 
-Scenes are rendered analytically here: cuboids with known poses in front of a plane, seen by a
-pinhole camera, so depth, masks, boxes and object coordinates are exact.
+Scenes are rendered analytically (conftest's ``make_scene``): cuboids with known poses in front
+of a plane, seen by a pinhole camera, so depth, masks, boxes and object coordinates are exact.
 """
 
 import io
@@ -16,17 +16,18 @@ import torchvision
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 
-from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, encode_rgbd
+from conftest import FEW_PROPOSALS, Primitive, make_scene
+from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig
 from uni6d_tv.geometry import quaternion_to_rotation_matrix
 from uni6d_tv.models import ABCPredictor, RTPredictor, Uni6D, uni6d_resnet18_fpn, uni6d_resnet50_fpn
-from uni6d_tv.tv_tensors import ObjectCoordinates, RGBDFrame
+from uni6d_tv.tv_tensors import RGBDFrame
 
 # --- synthetic scenes --------------------------------------------------------------------------
 
 HALF_EXTENTS = {1: (0.05, 0.035, 0.025), 2: (0.03, 0.03, 0.03)}  # class 2, a cube, is symmetric
-COLOURS = {1: (200, 60, 40), 2: (40, 90, 210)}
 SYMMETRIC = [2]
 NUM_CLASSES = 3
+MODEL_TARGET_KEYS = ("boxes", "labels", "masks", "rotations", "translations", "obj_coords")
 
 
 def rotation(axis, angle_deg):
@@ -54,47 +55,17 @@ OBJECT_POINTS = {label: cuboid_points(h) for label, h in HALF_EXTENTS.items()}
 
 
 def render_scene(objects, height=64, width=80, focal=110.0, plane_depth=0.9):
-    """Ray-cast cuboids ``[(label, R, t), ...]`` in front of a plane.
+    """Cuboids ``[(label, R, t), ...]`` before a fronto-parallel plane, by conftest's ``make_scene``.
 
     Returns the encode_rgbd frame and a target dict with torchvision's keys and the pose keys.
     """
-    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    rays = np.stack(((u - K[0, 2]) / focal, (v - K[1, 2]) / focal, np.ones_like(u)), axis=-1)  # z = 1
-    depth = np.full((height, width), plane_depth)
-    owner = np.full((height, width), -1)
-    coords = np.zeros((height, width, 3))
-    for index, (label, R, t) in enumerate(objects):
-        h = np.asarray(HALF_EXTENTS[label])
-        origin = -R.T @ t
-        direction = rays @ R  # R^T d, per pixel
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (-h - origin) / direction, (h - origin) / direction
-        near = np.nanmax(np.minimum(t1, t2), axis=-1)
-        far = np.nanmin(np.maximum(t1, t2), axis=-1)
-        hit = (near <= far) & (near > 0) & (near < depth)
-        depth[hit] = near[hit]
-        owner[hit] = index
-        coords[hit] = origin + near[hit, None] * direction[hit]
-    rgb = np.full((height, width, 3), 90.0) + 40 * (u / width)[..., None]
-    masks, boxes = [], []
-    for index, (label, _, _) in enumerate(objects):
-        mask = owner == index
-        shade = 0.6 + 0.4 * (coords[..., :1] - coords[..., :1].min()) / 0.1
-        rgb[mask] = (np.asarray(COLOURS[label]) * shade[mask]).clip(0, 255)
-        rows, cols = np.nonzero(mask)
-        boxes.append([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1])
-        masks.append(mask)
-    frame = encode_rgbd(rgb.astype(np.uint8), depth.astype(np.float32), K)
-    target = {
-        "boxes": torch.tensor(boxes, dtype=torch.float32),
-        "labels": torch.tensor([label for label, _, _ in objects], dtype=torch.int64),
-        "masks": torch.from_numpy(np.stack(masks)).to(torch.uint8),
-        "rotations": torch.tensor(np.stack([R for _, R, _ in objects]), dtype=torch.float32),
-        "translations": torch.tensor(np.stack([t for _, _, t in objects]), dtype=torch.float32),
-        "obj_coords": ObjectCoordinates(torch.from_numpy(coords.transpose(2, 0, 1).copy()).float()),
-    }
-    return frame, target
+    K = torch.tensor([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
+    cuboids = [
+        Primitive("cuboid", HALF_EXTENTS[n], torch.from_numpy(R), torch.from_numpy(t), n) for n, R, t in objects
+    ]
+    plane = (torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), plane_depth)
+    scene = make_scene(height, width, K=K, objects=cuboids, plane=plane, hole_fraction=0.0)
+    return scene.frame, {key: scene.target[key] for key in MODEL_TARGET_KEYS}
 
 
 SCENE_A = [
@@ -106,11 +77,7 @@ SCENE_B = [(1, rotation((0.3, -1, 0.2), -60), np.array([0.02, 0.03, 0.6]))]
 FAST = dict(
     min_size=64,
     max_size=128,
-    rpn_pre_nms_top_n_train=100,
-    rpn_post_nms_top_n_train=50,
-    rpn_pre_nms_top_n_test=100,
-    rpn_post_nms_top_n_test=50,
-    box_batch_size_per_image=16,
+    **FEW_PROPOSALS,
     box_detections_per_img=8,
     box_score_thresh=0.0,
     num_model_points=64,
