@@ -28,11 +28,10 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 import torch.utils.data
 
-from ..frame import encode_rgbd
 from .files import read_image, read_image_size, read_json
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import ObjectModelSet, load_bop_models
-from .targets import build_target, check_depth_units
+from .targets import build_sample, check_depth_units
 
 __all__ = ["BOPDataset", "read_bop_test_targets"]
 
@@ -337,10 +336,12 @@ class BOPDataset(torch.utils.data.Dataset):
             check_depth_units(depth, masks, translations, diameters, depth_path=depth_path)
         obj_coords = self._render_coords(image, instances, masks)
 
-        if self.depth_fill is not None:
-            depth = self.depth_fill(depth)
-        frame = encode_rgbd(rgb, depth, image.K)
-        target = build_target(
+        return build_sample(
+            rgb,
+            depth,
+            image.K,
+            depth_fill=self.depth_fill,
+            transforms=self.transforms,
             masks=masks,
             labels=[self.label_map[inst.obj_id] for inst in instances],
             rotations=rotations,
@@ -349,9 +350,6 @@ class BOPDataset(torch.utils.data.Dataset):
             image_id=index,
             min_visible_pixels=self.min_visible_pixels,
         )
-        if self.transforms is not None:
-            frame, target = self.transforms(frame, target)
-        return frame, target
 
     def _render_coords(self, image: _Image, instances: Sequence[_Instance], masks: np.ndarray) -> np.ndarray:
         # every annotated instance with a mesh is rendered, so that non-target objects occlude

@@ -27,15 +27,16 @@ spans ``[u, u + 1) x [v, v + 1)``, so a mask's box is ``[min u, min v, max u + 1
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Dict, Sequence
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from torchvision import tv_tensors
 
-from ..tv_tensors import ObjectCoordinates
+from ..frame import encode_rgbd
+from ..tv_tensors import ObjectCoordinates, RGBDFrame
 
-__all__ = ["build_target", "check_depth_units", "masks_to_boxes_xyxy"]
+__all__ = ["build_sample", "build_target", "check_depth_units", "masks_to_boxes_xyxy"]
 
 
 def masks_to_boxes_xyxy(masks: np.ndarray) -> np.ndarray:
@@ -142,3 +143,37 @@ def build_target(
         "iscrowd": torch.zeros(int(keep.sum()), dtype=torch.int64),
     }
 
+
+
+def build_sample(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    depth_fill: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+    transforms: Optional[Callable] = None,
+    **target_fields: Any,
+) -> Tuple[RGBDFrame, Dict[str, Any]]:
+    """The ``(frame, target)`` a loader returns for one loaded image.
+
+    Fills the depth holes (``depth_fill``), encodes the frame with ``encode_rgbd``, assembles
+    the target with :func:`build_target` and applies the joint ``transforms``.
+
+    Args:
+        rgb (ndarray): ``[H, W, 3]`` uint8 colour image.
+        depth (ndarray): ``[H, W]`` float32 depth, metres (0 = missing).
+        K (ndarray): ``[3, 3]`` intrinsics.
+        depth_fill (callable, optional): applied to the metric depth before encoding.
+        transforms (callable, optional): ``(frame, target) -> (frame, target)``.
+        **target_fields: the keyword arguments of :func:`build_target`.
+
+    Returns:
+        tuple[RGBDFrame, dict]: the sample (see the module docstring).
+    """
+    if depth_fill is not None:
+        depth = depth_fill(depth)
+    frame = encode_rgbd(rgb, depth, K)
+    target = build_target(**target_fields)
+    if transforms is not None:
+        frame, target = transforms(frame, target)
+    return frame, target

@@ -27,11 +27,10 @@ import numpy as np
 import scipy.io
 import torch.utils.data
 
-from ..frame import encode_rgbd
 from .files import read_image, read_image_size, require_file
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import YCBV_CLASSES, YCBV_SYMMETRIC_IDS, ObjectModelSet, load_ycbv_models
-from .targets import build_target, check_depth_units
+from .targets import build_sample, check_depth_units
 
 __all__ = ["YCBVideoDataset"]
 
@@ -213,10 +212,12 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                 "which needs models with meshes (pass models=<YCB-Video models folder>)"
             )
 
-        if self.depth_fill is not None:
-            depth = self.depth_fill(depth)
-        frame = encode_rgbd(rgb, depth, meta["K"])
-        target = build_target(
+        return build_sample(
+            rgb,
+            depth,
+            meta["K"],
+            depth_fill=self.depth_fill,
+            transforms=self.transforms,
             masks=masks,
             labels=cls_indexes,
             rotations=rotations,
@@ -225,9 +226,6 @@ class YCBVideoDataset(torch.utils.data.Dataset):
             image_id=index,
             min_visible_pixels=self.min_visible_pixels,
         )
-        if self.transforms is not None:
-            frame, target = self.transforms(frame, target)
-        return frame, target
 
     def __repr__(self) -> str:
         source = "frames folder" if self.image_set is None else f"image_set={self.image_set!r}"
