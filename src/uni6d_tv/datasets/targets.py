@@ -144,7 +144,6 @@ def build_target(
     }
 
 
-
 def build_sample(
     rgb: np.ndarray,
     depth: np.ndarray,
