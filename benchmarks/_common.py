@@ -1,4 +1,4 @@
-"""What the benchmark scripts share: the run header, alternating timing, synthetic samples.
+"""What the benchmark scripts share: the run start and header, alternating timing, synthetic samples.
 
 Timings on a shared machine drift with the load, so every ratio is measured in one process
 with the runs of the candidate and its baseline alternating (A, B, A, B, ...) and compared by
@@ -8,6 +8,7 @@ machine and the load average, so a figure can be traced to how it was made.
 
 from __future__ import annotations
 
+import argparse
 import os
 import platform
 import shlex
@@ -26,6 +27,7 @@ __all__ = [
     "cpu_model",
     "load_average",
     "print_header",
+    "start_run",
     "alternate",
     "median_ms",
     "synchronize",
@@ -65,6 +67,28 @@ def print_header(device: torch.device, extra: str = "") -> None:
         machine += f", GPU {torch.cuda.get_device_name(device)}"
     print(f"machine: {machine}, python {platform.python_version()}{extra}")
     print(f"load average at start: {load_average()}")
+
+
+def start_run(
+    parser: argparse.ArgumentParser, argv: Optional[Sequence[str]] = None
+) -> Tuple[argparse.Namespace, torch.device]:
+    """Parse ``argv``, apply ``--threads``, check ``--device`` and print the run header.
+
+    Args:
+        parser (ArgumentParser): the script's parser; it defines ``--threads`` and ``--device``.
+        argv (Sequence[str], optional): the arguments (default ``sys.argv[1:]``).
+
+    Returns:
+        tuple[Namespace, torch.device]: the parsed arguments and the device.
+    """
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda but CUDA is not available")
+    print_header(device)
+    return args, device
 
 
 def synchronize(device: torch.device) -> None:

@@ -35,7 +35,7 @@ from torchvision.models.detection.backbone_utils import resnet_fpn_backbone
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import uni6d_tv.models.transform as uni6d_transform  # noqa: E402
-from _common import alternate, load_average, median_ms, print_header, synchronize  # noqa: E402
+from _common import alternate, load_average, median_ms, start_run, synchronize  # noqa: E402
 from uni6d_tv import encode_rgbd  # noqa: E402
 from uni6d_tv.models import uni6d_resnet50_fpn, uni6d_resnet18_fpn  # noqa: E402
 
@@ -133,15 +133,8 @@ def main(argv=None) -> None:
     parser.add_argument("--amp", action="store_true", help="autocast float16 (CUDA)")
     parser.add_argument("--channels-last", action="store_true", help="channels_last weights")
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
-    args = parser.parse_args(argv)
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda but CUDA is not available")
+    args, device = start_run(parser, argv)
     torch.manual_seed(0)
-    print_header(device)
     width, height = args.size
     models = build_models(args, device)
     rgb, depth, K = test_image(width, height)

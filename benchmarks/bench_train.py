@@ -35,7 +35,7 @@ from _common import (  # noqa: E402
     alternate,
     load_average,
     median_ms,
-    print_header,
+    start_run,
     stock_inputs,
     synthetic_samples,
 )
@@ -81,14 +81,7 @@ def main(argv=None) -> None:
                         "so the heads that run on positives (mask, abc, RT) cost what they cost in real training")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--amp", action="store_true", help="autocast float16 with a GradScaler (CUDA)")
-    args = parser.parse_args(argv)
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda but CUDA is not available")
-    print_header(device)
+    args, device = start_run(parser, argv)
     models_dir = args.models or (SHARED_YCBV_MODELS if SHARED_YCBV_MODELS.is_dir() else None)
     samples, dataset = synthetic_samples(args.batch, args.size, models_dir=models_dir, seed=0)
     frames = [f.to(device) for f, _ in samples]
