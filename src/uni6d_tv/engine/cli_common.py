@@ -1,8 +1,9 @@
-"""What the ``train``, ``eval`` and ``predict`` commands share: datasets, output folders, devices."""
+"""What the ``uni6d`` commands share: sub-parsers, argument types, datasets, output folders, devices."""
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
@@ -10,9 +11,69 @@ import torch
 
 from .checkpoint import check_writable_dir
 
-__all__ = ["DATASET_FORMATS", "add_dataset_arguments", "open_dataset", "output_folder", "resolve_device", "labels_of"]
+__all__ = [
+    "DATASET_FORMATS",
+    "add_command_parser",
+    "positive_int",
+    "json_object",
+    "add_dataset_arguments",
+    "open_dataset",
+    "output_folder",
+    "resolve_device",
+    "labels_of",
+]
 
 DATASET_FORMATS = ("bop", "ycbv")
+
+
+def add_command_parser(subparsers, name: str, *, help: str, description: str, examples: str, **kwargs):
+    """Add the ``uni6d <name>`` sub-parser, with ``examples`` as its epilog, printed as written.
+
+    Args:
+        subparsers: what ``ArgumentParser.add_subparsers`` returned.
+        name (str): the command.
+        help (str): its line in ``uni6d --help``.
+        description (str): the first paragraph of ``uni6d <name> --help``.
+        examples (str): the text after the options: example command lines and what they write.
+        **kwargs: more ``add_parser`` arguments.
+
+    Returns:
+        ArgumentParser: the command's parser.
+    """
+    return subparsers.add_parser(
+        name,
+        help=help,
+        description=description,
+        epilog=examples,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        **kwargs,
+    )
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1; an argparse type."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def json_object(text: str, option: str, *, expected: str = "a JSON object") -> Dict[str, Any]:
+    """The JSON object that the value ``text`` of ``option`` holds.
+
+    Raises:
+        ValueError: naming ``option``, when ``text`` is not JSON or not ``expected``.
+    """
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{option} is not valid JSON: {exc}") from exc
+    if not isinstance(value, dict):
+        raise ValueError(f"{option} must be {expected}, got {text!r}")
+    return value
 
 
 def add_dataset_arguments(parser: argparse.ArgumentParser, *, split: str, required: bool = True) -> None:

@@ -7,7 +7,7 @@ import json
 import math
 from pathlib import Path
 
-from .cli_common import add_dataset_arguments, open_dataset, output_folder, resolve_device
+from .cli_common import add_command_parser, add_dataset_arguments, open_dataset, output_folder, resolve_device
 
 __all__ = ["add_parser", "run"]
 
@@ -25,12 +25,12 @@ summary.json and the BOP results CSV (METHOD_DATASET-SPLIT.csv, for the BOP tool
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``eval`` command to ``uni6d``'s sub-parsers."""
-    parser = subparsers.add_parser(
+    parser = add_command_parser(
+        subparsers,
         "eval",
         help="evaluate a checkpoint: pose table, COCO mAP, BOP results CSV",
         description="Evaluate a trained Uni6D checkpoint on a dataset.",
-        epilog=_EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        examples=_EXAMPLES,
     )
     add_dataset_arguments(parser, split="test")
     parser.add_argument("--checkpoint", metavar="CKPT", required=True, help="a checkpoint written by `uni6d train`")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .cli_common import DATASET_FORMATS, output_folder, resolve_device
+from .cli_common import DATASET_FORMATS, add_command_parser, output_folder, resolve_device
 
 __all__ = ["add_parser", "run"]
 
@@ -26,12 +26,12 @@ Writes <out>/predictions.json (or .csv): per detection the image, label, class, 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``predict`` command to ``uni6d``'s sub-parsers."""
-    parser = subparsers.add_parser(
+    parser = add_command_parser(
+        subparsers,
         "predict",
         help="predict 6D poses on RGB-D images or a dataset; write JSON/CSV and overlays",
         description="Run a trained Uni6D checkpoint on RGB-D images.",
-        epilog=_EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        examples=_EXAMPLES,
     )
     parser.add_argument("--checkpoint", metavar="CKPT", required=True, help="a checkpoint written by `uni6d train`")
     parser.add_argument("--out", metavar="DIR", required=True, help="folder for predictions and overlays")

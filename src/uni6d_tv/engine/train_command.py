@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from dataclasses import fields
 from typing import Any, Dict
 
-from .cli_common import add_dataset_arguments, labels_of, open_dataset, output_folder
+from .cli_common import add_command_parser, add_dataset_arguments, json_object, labels_of, open_dataset, output_folder
 
 __all__ = ["add_parser", "run"]
 
@@ -45,12 +44,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     from .config import TrainConfig
 
     defaults = TrainConfig()
-    parser = subparsers.add_parser(
+    parser = add_command_parser(
+        subparsers,
         "train",
         help="train a Uni6D model (resumable, multi-GPU with torchrun)",
         description="Train a Uni6D pose model with the paper's recipe (every part configurable).",
-        epilog=_EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        examples=_EXAMPLES,
         argument_default=argparse.SUPPRESS,  # tells given options from defaults when resuming
     )
     add_dataset_arguments(parser, split="train_synt")
@@ -164,12 +163,7 @@ def _model_spec(args: argparse.Namespace, dataset):
     if hasattr(args, "trainable_backbone_layers"):
         kwargs["trainable_backbone_layers"] = args.trainable_backbone_layers
     if hasattr(args, "model_kwargs"):
-        try:
-            extra = json.loads(args.model_kwargs)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--model-kwargs is not valid JSON: {exc}") from exc
-        if not isinstance(extra, dict):
-            raise ValueError(f"--model-kwargs must be a JSON object, got {args.model_kwargs!r}")
+        extra = json_object(args.model_kwargs, "--model-kwargs")
         clashes = sorted(set(extra) & set(kwargs))
         if clashes:
             raise ValueError(f"--model-kwargs sets {clashes}, which have their own options")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import re
 
+from ..engine.cli_common import add_command_parser, positive_int
+
 __all__ = ["add_parser", "parse_size", "run"]
 
 _EXAMPLES = """\
@@ -31,43 +33,33 @@ def parse_size(text: str):
     return width, height
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``synth`` command to ``uni6d``'s sub-parsers."""
-    parser = subparsers.add_parser(
+    parser = add_command_parser(
+        subparsers,
         "synth",
         help="render a synthetic RGB-D dataset in BOP format",
         description="Render random table-top RGB-D scenes of meshes into a BOP dataset.",
-        epilog=_EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        examples=_EXAMPLES,
     )
     parser.add_argument("--models", metavar="DIR", help="folder of meshes: a BOP models folder (mm), "
                         "the YCB-Video layout <name>/textured.obj, or .ply/.obj/.stl files (default: built-in objects)")
     parser.add_argument("--out", metavar="DIR", required=True, help="dataset root to write")
-    parser.add_argument("--num-images", type=_positive_int, required=True, metavar="N")
+    parser.add_argument("--num-images", type=positive_int, required=True, metavar="N")
     parser.add_argument("--size", type=parse_size, required=True, metavar="WxH", help="image size, e.g. 640x480")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same files (default 0)")
-    parser.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
+    parser.add_argument("--workers", type=positive_int, default=None, help="processes (default: all cores)")
     parser.add_argument("--mesh-units", choices=("auto", "m", "mm"), default="auto",
                         help="units of --models meshes; auto: mm for BOP folders or when objects "
                         "look larger than 3 units, else metres")
-    parser.add_argument("--obj-ids", type=_positive_int, nargs="+", metavar="ID", help="use only these objects")
-    parser.add_argument("--objects-per-image", type=_positive_int, nargs=2, default=(3, 6), metavar=("MIN", "MAX"))
+    parser.add_argument("--obj-ids", type=positive_int, nargs="+", metavar="ID", help="use only these objects")
+    parser.add_argument("--objects-per-image", type=positive_int, nargs=2, default=(3, 6), metavar=("MIN", "MAX"))
     parser.add_argument("--random-intrinsics", action="store_true", help="jitter focal length and principal point")
     parser.add_argument("--no-depth-noise", action="store_true", help="write noise-free sensor depth")
-    parser.add_argument("--texture-size", type=_positive_int, default=1024,
+    parser.add_argument("--texture-size", type=positive_int, default=1024,
                         help="downsample textures to at most this many pixels a side (default 1024)")
     parser.add_argument("--split", default="train_synt", help="split folder name (default train_synt)")
-    parser.add_argument("--images-per-scene", type=_positive_int, default=1000)
+    parser.add_argument("--images-per-scene", type=positive_int, default=1000)
     parser.add_argument("--save-clean-depth", action="store_true",
                         help="also write depth_clean/ (noise-free depth, same depth_scale)")
     parser.add_argument("--save-obj-coords", action="store_true",
