@@ -1,12 +1,22 @@
 """Pose errors of the 6D pose benchmarks: ADD, ADD-S and ADD(S), batched in torch.
 
 Every function takes ``N`` estimated and ``N`` ground-truth poses and the object's model
-points, and returns one error per instance. The work runs on the device of ``R_pred``, in
-blocks of at most ``chunk_size`` point pairs, so memory stays bounded whatever ``N`` and the
-number of points, and a GPU runs it at full speed.
+points, and returns one error per instance: an ``[N]`` tensor in metres. The work runs on the
+device of ``R_pred``, in blocks of at most ``chunk_size`` point pairs, so memory stays bounded
+whatever ``N`` and the number of points, and a GPU runs it at full speed.
 
 Convention: lengths are metres; a pose maps object to camera, ``x_cam = R x_obj + t``, with
 ``R`` a ``[3, 3]`` rotation and ``t`` a ``[3]`` translation (see :mod:`uni6d_tv.geometry`).
+
+The arguments of :func:`add_error`, :func:`add_s_error` and :func:`add_or_add_s_error`:
+
+* ``R_pred`` (Tensor): ``[N, 3, 3]`` estimated rotations.
+* ``t_pred`` (Tensor): ``[N, 3]`` estimated translations (metres).
+* ``R_gt`` (Tensor): ``[N, 3, 3]`` ground-truth rotations.
+* ``t_gt`` (Tensor): ``[N, 3]`` ground-truth translations (metres).
+* ``points`` (Tensor): ``[P, 3]`` model points shared by all instances, or ``[N, P, 3]`` per
+  instance, in the object frame (metres).
+* ``chunk_size`` (int, keyword): the most point-pair distances held at once.
 
 * **ADD** (Hinterstoisser et al. 2012): the mean distance between corresponding model points,
   ``mean_x ||(R x + t) - (R* x + t*)||``.
@@ -43,9 +53,10 @@ def _check_chunk_size(chunk_size: int) -> None:
 
 
 def _check_poses(
-    R_pred: Tensor, t_pred: Tensor, R_gt: Tensor, t_gt: Tensor, points: Tensor
+    R_pred: Tensor, t_pred: Tensor, R_gt: Tensor, t_gt: Tensor, points: Tensor, chunk_size: int
 ) -> Tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Validate shapes, move everything to ``R_pred``'s device and to one floating dtype."""
+    """Validate ``chunk_size`` and the shapes, move everything to ``R_pred``'s device and to one floating dtype."""
+    _check_chunk_size(chunk_size)
     for name, value in (("R_pred", R_pred), ("t_pred", t_pred), ("R_gt", R_gt), ("t_gt", t_gt), ("points", points)):
         if not isinstance(value, Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
@@ -89,22 +100,14 @@ def add_error(
 ) -> Tensor:
     """ADD: mean distance between corresponding model points under the two poses.
 
-    Convention: metres; ``x_cam = R x_obj + t`` (see the module docstring).
-
     Args:
-        R_pred (Tensor): ``[N, 3, 3]`` estimated rotations.
-        t_pred (Tensor): ``[N, 3]`` estimated translations (metres).
-        R_gt (Tensor): ``[N, 3, 3]`` ground-truth rotations.
-        t_gt (Tensor): ``[N, 3]`` ground-truth translations (metres).
-        points (Tensor): ``[P, 3]`` model points shared by all instances, or ``[N, P, 3]``
-            per instance, in the object frame (metres).
-        chunk_size (int): the most point distances held at once.
+        R_pred, t_pred, R_gt, t_gt, points, chunk_size: see the module docstring, and its
+            *Convention* (metres, ``x_cam = R x_obj + t``).
 
     Returns:
-        Tensor: ``[N]`` errors in metres, on ``R_pred``'s device.
+        Tensor: ``[N]`` ADD errors in metres, on ``R_pred``'s device.
     """
-    _check_chunk_size(chunk_size)
-    R_pred, t_pred, R_gt, t_gt, points = _check_poses(R_pred, t_pred, R_gt, t_gt, points)
+    R_pred, t_pred, R_gt, t_gt, points = _check_poses(R_pred, t_pred, R_gt, t_gt, points, chunk_size)
     # (R x + t) - (R* x + t*) = (R - R*) x + (t - t*): no cancellation of two large camera points
     dR, dt = R_pred - R_gt, t_pred - t_gt
     step = _instances_per_block(points.shape[-2], 3, chunk_size)
@@ -137,22 +140,14 @@ def add_s_error(
     """ADD-S: mean distance from each ground-truth-posed point to the nearest estimated-posed one.
 
     The nearest neighbours are exact (all pairs, in blocks of ``chunk_size``), not approximate.
-    Convention: metres; ``x_cam = R x_obj + t`` (see the module docstring).
-
     Args:
-        R_pred (Tensor): ``[N, 3, 3]`` estimated rotations.
-        t_pred (Tensor): ``[N, 3]`` estimated translations (metres).
-        R_gt (Tensor): ``[N, 3, 3]`` ground-truth rotations.
-        t_gt (Tensor): ``[N, 3]`` ground-truth translations (metres).
-        points (Tensor): ``[P, 3]`` model points shared by all instances, or ``[N, P, 3]``
-            per instance, in the object frame (metres).
-        chunk_size (int): the most point-pair distances held at once.
+        R_pred, t_pred, R_gt, t_gt, points, chunk_size: see the module docstring, and its
+            *Convention* (metres, ``x_cam = R x_obj + t``).
 
     Returns:
-        Tensor: ``[N]`` errors in metres, on ``R_pred``'s device.
+        Tensor: ``[N]`` ADD-S errors in metres, on ``R_pred``'s device.
     """
-    _check_chunk_size(chunk_size)
-    R_pred, t_pred, R_gt, t_gt, points = _check_poses(R_pred, t_pred, R_gt, t_gt, points)
+    R_pred, t_pred, R_gt, t_gt, points = _check_poses(R_pred, t_pred, R_gt, t_gt, points, chunk_size)
     num_points = points.shape[-2]
     step = _instances_per_block(num_points, min(num_points, chunk_size), chunk_size)
     errors = []
@@ -178,26 +173,19 @@ def add_or_add_s_error(
 ) -> Tensor:
     """ADD(S): ADD-S for symmetric instances, ADD for the others.
 
-    Convention: metres; ``x_cam = R x_obj + t`` (see the module docstring).
-
     Args:
-        R_pred (Tensor): ``[N, 3, 3]`` estimated rotations.
-        t_pred (Tensor): ``[N, 3]`` estimated translations (metres).
-        R_gt (Tensor): ``[N, 3, 3]`` ground-truth rotations.
-        t_gt (Tensor): ``[N, 3]`` ground-truth translations (metres).
-        points (Tensor): ``[P, 3]`` or ``[N, P, 3]`` object-frame model points (metres).
+        R_pred, t_pred, R_gt, t_gt, points, chunk_size: see the module docstring, and its
+            *Convention* (metres, ``x_cam = R x_obj + t``).
         symmetric (bool or Tensor): whether each instance's object is symmetric; a bool for
             all instances or an ``[N]`` bool tensor.
-        chunk_size (int): the most point-pair distances held at once.
 
     Returns:
-        Tensor: ``[N]`` errors in metres, on ``R_pred``'s device.
+        Tensor: ``[N]`` ADD(S) errors in metres, on ``R_pred``'s device.
     """
-    _check_chunk_size(chunk_size)
     if isinstance(symmetric, bool):
         error = add_s_error if symmetric else add_error
         return error(R_pred, t_pred, R_gt, t_gt, points, chunk_size=chunk_size)
-    R_pred, t_pred, R_gt, t_gt, points = _check_poses(R_pred, t_pred, R_gt, t_gt, points)
+    R_pred, t_pred, R_gt, t_gt, points = _check_poses(R_pred, t_pred, R_gt, t_gt, points, chunk_size)
     n = R_pred.shape[0]
     if not isinstance(symmetric, Tensor) or symmetric.dtype != torch.bool or symmetric.shape != (n,):
         got = (
