@@ -40,8 +40,6 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 import torch
 from torch.utils.data import Dataset
-from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
-from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -50,7 +48,8 @@ from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_SYMMETRIC_IDS  # noqa: E402
 from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
 from uni6d_tv.engine.evaluate import DatasetClasses, evaluate  # noqa: E402
-from uni6d_tv.models import ABCPredictor, RTPredictor, uni6d_resnet18_fpn  # noqa: E402
+from uni6d_tv.frame import ChannelConfig  # noqa: E402
+from uni6d_tv.models import uni6d_resnet18_fpn  # noqa: E402
 from uni6d_tv.transforms import Uni6DPresetTrain  # noqa: E402
 
 RESULTS_DIR = REPO_ROOT / "benchmarks" / "results" / "ablation"
@@ -196,34 +195,29 @@ def load_data(work_dir: Path, settings: Settings, models_dir: Path):
 # --- model ---------------------------------------------------------------------------------
 
 
-def build_model(run: Run, settings: Settings, num_classes: int, object_points, symmetric) -> torch.nn.Module:
+def build_model(run: Run, settings: Settings, train_frames, num_classes: int, object_points, symmetric) -> torch.nn.Module:
     """The light Uni6D: ResNet-18-FPN, ``head_width``-wide heads, few proposals and RoIs.
 
     The box, RT, mask and abc heads are torchvision's and Uni6D's own layers, only narrower
     (``head_width`` features instead of 1024 / 256) and with two convolutions instead of
-    four, so that a run fits a CPU budget. Every detection is kept at evaluation (score
-    threshold 0), so that the pose metrics compare poses rather than detection thresholds.
+    four, so that a run fits a CPU budget. The channels are normalised with the training
+    frames' statistics. Every detection is kept at evaluation (score threshold 0), so that
+    the pose metrics compare poses rather than detection thresholds.
     """
     width = settings.head_width
-    resolution = 7
     height = settings.size[1]
     min_size = settings.augmented_min_sizes if run.spatial_augmentation else (height,)
     return uni6d_resnet18_fpn(
         weights_backbone=None,
-        channels=run.channels,
+        num_classes=num_classes,
+        channels=ChannelConfig.from_frames(train_frames, run.channels),
         object_points=object_points,
         symmetric_classes=symmetric,
         loss_weights={"abc": run.abc_weight},
         min_size=min_size,
         max_size=math.ceil(max(min_size) * settings.size[0] / height),
-        box_head=TwoMLPHead(256 * resolution**2, width),
-        box_predictor=FastRCNNPredictor(width, num_classes),
-        mask_head=MaskRCNNHeads(256, (width, width), 1),
-        mask_predictor=MaskRCNNPredictor(width, width, num_classes),
-        rt_head=TwoMLPHead(256 * resolution**2, width),
-        rt_predictor=RTPredictor(width, num_classes),
-        abc_head=MaskRCNNHeads(256, (width, width), 1),
-        abc_predictor=ABCPredictor(width, num_classes),
+        representation_size=width,
+        mask_head_layers=(width, width),
         rpn_pre_nms_top_n_train=600,
         rpn_post_nms_top_n_train=300,
         rpn_pre_nms_top_n_test=300,
@@ -288,8 +282,9 @@ def execute(
     torch.set_num_threads(threads)
     torch.manual_seed(settings.seed)
     symmetric = _symmetric_labels(settings)
-    model = build_model(run, settings, train.num_classes, train.object_points(), symmetric)
     train_set = InMemory(train, train_transforms(run))
+    train_frames = (frame for frame, _ in train_set.samples)
+    model = build_model(run, settings, train_frames, train.num_classes, train.object_points(), symmetric)
     iters_per_epoch = math.ceil(len(train_set) / settings.batch_size)
     epochs = math.ceil(settings.steps / iters_per_epoch)
     config = TrainConfig(
@@ -299,8 +294,9 @@ def execute(
         lr=settings.lr,
         warmup_epochs=min(1.0, epochs / 10),
         lr_milestones=(round(0.75 * epochs), round(0.9 * epochs)),
+        # λ0 rises only as the learning rate drops, as in the paper's recipe
         rt_weights=(1.0, 5.0, 10.0),
-        rt_weight_milestones=(0, round(0.3 * epochs), round(0.6 * epochs)),
+        rt_weight_milestones=(0, round(0.75 * epochs), round(0.9 * epochs)),
         grad_clip_norm=settings.grad_clip_norm,
         seed=settings.seed,
         device="cpu",
@@ -369,22 +365,6 @@ def execute(
     return result
 
 
-def add_diagnostics(run: Run, settings: Settings, train: BOPDataset, test_samples: Dataset, work_dir: Path) -> None:
-    """Add ``translation_diagnostics`` to a cached result that lacks them, from its checkpoint."""
-    from uni6d_tv.engine import load_checkpoint
-    from uni6d_tv.engine.checkpoint import load_state
-
-    path = result_path(run)
-    result = json.loads(path.read_text())
-    if "translation_diagnostics" in result:
-        return
-    checkpoint = work_dir / run.name / "last.pt"
-    model = build_model(run, settings, train.num_classes, train.object_points(), _symmetric_labels(settings))
-    load_state(model, load_checkpoint(checkpoint)["model"], source=str(checkpoint))
-    result["translation_diagnostics"] = translation_diagnostics(model, test_samples, InMemory(train))
-    path.write_text(json.dumps(result, indent=2, default=float) + "\n")
-
-
 # --- tables --------------------------------------------------------------------------------
 
 
@@ -440,8 +420,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--only", action="append", choices=[r.name for r in RUNS], help="run only this (repeatable)")
     parser.add_argument("--max-runs", type=int, default=None, help="at most this many new runs in this call")
     parser.add_argument("--table-only", action="store_true", help="print the cached tables and exit")
-    parser.add_argument("--diagnose", action="store_true",
-                        help="add per-axis translation errors to cached results made before they were recorded")
     parser.add_argument("--models", type=Path, default=SHARED_YCBV_MODELS, help="YCB-Video mesh folder")
     parser.add_argument("--work-dir", type=Path, default=REPO_ROOT / "runs" / "ablation",
                         help="scenes and resumable run folders (not committed)")
@@ -471,14 +449,6 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
         parser.error(f"--models {args.models} is not a folder: the ablation renders the YCB-Video meshes "
                      "(../shared/data/ycbv/models next to the repository)")
     done = _cached(settings)
-    if args.diagnose:
-        train, test = load_data(args.work_dir, settings, args.models)
-        test_samples = InMemory(test)
-        test_samples.dataset = test
-        for name in done:
-            add_diagnostics(RUNS_BY_NAME[name], settings, train, test_samples, args.work_dir)
-        print_tables(settings)
-        return
     todo = [RUNS_BY_NAME[n] for n in (args.only or [r.name for r in RUNS]) if n not in done]
     if args.max_runs is not None:
         todo = todo[: args.max_runs]

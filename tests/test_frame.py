@@ -152,6 +152,28 @@ def test_parse_all_and_bad_specs():
             ChannelConfig(pe_dim=pe_dim)
 
 
+def test_from_frames_takes_the_measured_depth_statistics():
+    frames = [make_scene(48, 64, seed=seed, hole_fraction=0.1).frame for seed in (0, 1)]
+    config = ChannelConfig.from_frames(frames, "rgbd+uv")
+    plain = torch.stack([f.as_subclass(torch.Tensor) for f in frames]).double()
+    valid = plain[:, FRAME_LAYOUT.depth] > 0  # the holes (depth 0) do not count
+    depth = plain[:, FRAME_LAYOUT.depth][valid]
+    xy = plain[:, FRAME_LAYOUT.xy].permute(1, 0, 2, 3)[:, valid]
+    assert config.spec == "rgbd+uv" and config.reference_size == (64, 48)
+    assert config.depth_mean == pytest.approx(depth.mean().item(), abs=5e-4)
+    assert config.depth_std == pytest.approx(depth.std().item(), abs=5e-4)
+    assert config.xy_std == pytest.approx(xy.pow(2).mean().sqrt().item(), abs=5e-4)
+    assert ChannelConfig.from_frames(frames, xy_std=0.5).xy_std == 0.5  # keywords override
+    sizes = ChannelConfig.from_frames([frames[0], make_scene(32, 40).frame])
+    assert sizes.reference_size == ChannelConfig().reference_size  # no common size: the default
+    empty = frames[0].clone()
+    empty[FRAME_LAYOUT.depth] = 0
+    with pytest.raises(ValueError, match="measured"):
+        ChannelConfig.from_frames([empty])
+    with pytest.raises(ValueError, match="channels"):
+        ChannelConfig.from_frames([frames[0][:4]])
+
+
 @pytest.mark.parametrize("pe_dim", [4, 8, 16])
 def test_each_encoding_matches_its_formula(pe_dim):
     scene = make_scene(20, 28, seed=2, num_objects=1)

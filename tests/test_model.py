@@ -13,13 +13,11 @@ import pytest
 import torch
 import torchvision
 
-from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
-from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
 
 from conftest import FEW_PROPOSALS, Primitive, make_scene
 from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig
 from uni6d_tv.geometry import quaternion_to_rotation_matrix
-from uni6d_tv.models import ABCPredictor, RTPredictor, Uni6D, uni6d_resnet18_fpn, uni6d_resnet50_fpn
+from uni6d_tv.models import Uni6D, uni6d_resnet18_fpn, uni6d_resnet50_fpn
 from uni6d_tv.tv_tensors import RGBDFrame
 
 # --- synthetic scenes --------------------------------------------------------------------------
@@ -86,17 +84,7 @@ FAST = dict(
 
 def light_heads(num_classes=NUM_CLASSES, width=32, representation=128):
     """Narrow box, mask, RT and abc heads: the default 256-channel heads dominate CPU time."""
-    return dict(
-        num_classes=None,  # taken from box_predictor, as in torchvision
-        box_head=TwoMLPHead(256 * 7 * 7, representation),
-        box_predictor=FastRCNNPredictor(representation, num_classes),
-        mask_head=MaskRCNNHeads(256, (width,) * 4, 1),
-        mask_predictor=MaskRCNNPredictor(width, width, num_classes),
-        rt_head=TwoMLPHead(256 * 7 * 7, representation),
-        rt_predictor=RTPredictor(representation, num_classes),
-        abc_head=MaskRCNNHeads(256, (width,) * 4, 1),
-        abc_predictor=ABCPredictor(width, num_classes),
-    )
+    return dict(num_classes=num_classes, representation_size=representation, mask_head_layers=(width,) * 4)
 
 
 def small_model(seed=0, default_heads=False, **kwargs):
@@ -158,7 +146,7 @@ def test_training_losses_finite(batch):
     torchvision_losses = {"loss_classifier", "loss_box_reg", "loss_mask", "loss_objectness", "loss_rpn_box_reg"}
     assert set(losses) == torchvision_losses | {"loss_rt", "loss_abc"}
     assert all(torch.isfinite(v) and v.ndim == 0 for v in losses.values())
-    assert losses["loss_rt"] > 0.1  # the untrained head predicts t = 0: off by ~0.5 m
+    assert losses["loss_rt"] > 0.1  # the untrained head predicts t = (0, 0, depth_mean 1 m): ~0.5 m off
     assert losses["loss_abc"] > 0
     sum(losses.values()).backward()
     rt = model.roi_heads.rt_predictor
@@ -171,7 +159,7 @@ def test_few_steps_reduce_loss_rt():
     frame, target = render_scene(SCENE_A)  # one fixed scene, with a symmetric (ADD-S) object
     model = small_model(seed=1)
     model.train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
     history = []
     for _ in range(10):
         losses = model([frame], [target])
@@ -181,6 +169,68 @@ def test_few_steps_reduce_loss_rt():
         optimizer.step()
     assert all(math.isfinite(x) for x in history)
     assert min(history[-3:]) < 0.35 * history[0], history
+
+
+def test_rt_head_reads_the_roi_aligned_input_geometry(batch):
+    frames, targets = batch
+    model = small_model()
+    names = model.channels.names
+    geometry = model.roi_heads.rt_input_channels
+    assert [names[i] for i in geometry] == [n for n in names if n not in ("red", "green", "blue")]
+    assert model.roi_heads.rt_head.fc6.in_features == (256 + len(geometry)) * 7 * 7
+    model.train()
+    sum(model(frames, targets).values()).backward()
+    assert model.roi_heads.network_input is None  # consumed, not kept until the next pass
+    grad = model.roi_heads.rt_head.fc6.weight.grad
+    assert grad[:, 256 * 49 :].abs().sum() > 0  # the geometry columns learn
+    # the RoI heads on their own say what they miss
+    images, _ = model.transform(frames, None)
+    features = model.backbone(images.tensors)
+    model.eval()
+    proposals, _ = model.rpn(images, features)
+    model.roi_heads.network_input = None
+    with pytest.raises(ValueError, match="network_input"):
+        model.roi_heads(features, proposals, images.image_sizes)
+
+
+def test_paper_rt_head_without_input_geometry(batch):
+    frames, targets = batch
+    model = small_model(rt_input_geometry=False)
+    assert model.roi_heads.rt_input_channels == [] and model.roi_heads.rt_head.fc6.in_features == 256 * 7 * 7
+    model.train()
+    assert torch.isfinite(model(frames, targets)["loss_rt"])
+    model.eval()
+    assert model(frames)[0]["translations"].shape[-1] == 3
+
+
+@pytest.mark.parametrize("per_image", [1, None])
+def test_abc_head_trains_on_a_subset_of_positive_rois(batch, per_image):
+    frames, targets = batch
+    model = small_model(abc_rois_per_image=per_image)
+    seen = {}
+    model.roi_heads.abc_head.register_forward_hook(lambda m, args, out: seen.update(abc=args[0].shape[0]))
+    model.roi_heads.mask_head.register_forward_hook(lambda m, args, out: seen.update(mask=args[0].shape[0]))
+    model.train()
+    losses = model(frames, targets)
+    assert torch.isfinite(losses["loss_abc"]) and losses["loss_abc"] > 0
+    assert seen["mask"] > len(frames)  # several positive RoIs per image
+    assert seen["abc"] == (len(frames) if per_image == 1 else seen["mask"])
+
+
+def test_abc_rois_per_image_validated():
+    with pytest.raises(ValueError, match="abc_rois_per_image"):
+        small_model(abc_rois_per_image=0)
+
+
+def test_head_widths():
+    model = small_model(representation_size=48, mask_head_layers=(24, 16))
+    heads = model.roi_heads
+    assert heads.box_head.fc7.out_features == heads.rt_head.fc7.out_features == 48
+    assert heads.box_predictor.cls_score.in_features == heads.rt_predictor.translation.in_features == 48
+    assert [layer[0].out_channels for layer in heads.mask_head] == [layer[0].out_channels for layer in heads.abc_head] == [24, 16]
+    assert heads.mask_predictor.conv5_mask.in_channels == heads.abc_predictor.coords.in_channels == 16
+    with pytest.raises(ValueError, match="mask_head_layers"):
+        small_model(mask_head_layers=())
 
 
 def test_empty_targets_give_zero_pose_losses(model):

@@ -167,6 +167,23 @@ def test_rt_predictor_shapes_and_identity_start():
     torch.testing.assert_close(q.norm(dim=-1), torch.ones(5, 4))
 
 
+def test_rt_predictor_translation_is_normalised():
+    predictor = RTPredictor(16, num_classes=2, translation_mean=(0.0, 0.0, 0.8), translation_scale=(0.2, 0.2, 0.4))
+    _, t = predictor(torch.zeros(3, 16))
+    torch.testing.assert_close(t, torch.tensor([0.0, 0.0, 0.8]).expand(3, 2, 3))  # starts at the mean
+    with torch.no_grad():
+        predictor.translation.bias.fill_(1.0)
+    _, t = predictor(torch.zeros(3, 16))
+    torch.testing.assert_close(t, torch.tensor([0.2, 0.2, 1.2]).expand(3, 2, 3))  # one unit = one scale
+    assert {"translation_mean", "translation_scale"} <= set(predictor.state_dict())
+
+
+@pytest.mark.parametrize("mean, scale", [((0, 0), (1, 1, 1)), ((0, 0, 1), (1, 0, 1)), ((0, 0, 1), (1, -1, 1))])
+def test_rt_predictor_bad_translation_normalisation(mean, scale):
+    with pytest.raises(ValueError, match="translation_mean and translation_scale"):
+        RTPredictor(16, num_classes=2, translation_mean=mean, translation_scale=scale)
+
+
 def test_abc_predictor_shape():
     assert ABCPredictor(8, num_classes=3)(torch.randn(2, 8, 14, 14)).shape == (2, 3, 3, 14, 14)
 

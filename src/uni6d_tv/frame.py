@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import asdict, dataclass
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Iterable, Optional, Tuple
 
 import numpy as np
 import torch
@@ -122,6 +122,46 @@ class ChannelConfig:
         if "pe" not in chosen:
             pe_dim = 0
         return cls(uv="uv" in chosen, xy="xy" in chosen, pe_dim=pe_dim, normals="nrm" in chosen, **kwargs)
+
+    @classmethod
+    def from_frames(cls, frames: Iterable[Tensor], spec: str = "all", **kwargs: Any) -> "ChannelConfig":
+        """The ``spec`` channels normalised with the statistics of training frames.
+
+        ``depth_mean`` / ``depth_std`` are those of the measured (non-zero) depth, ``xy_std``
+        that of x and y at those pixels, rounded to the millimetre; ``reference_size`` is the
+        frames' (width, height) when they all share it. ``kwargs`` override any field. The
+        model's RT head also takes its translation scale from these statistics.
+
+        Args:
+            frames (iterable of Tensor): ``[8, H, W]`` ``encode_rgbd`` frames.
+            spec (str): channel spec, as :meth:`parse`.
+
+        Raises:
+            ValueError: if no frame has measured depth.
+        """
+        depth_sum = depth_sq = xy_sq = count = 0.0
+        sizes = set()
+        for frame in frames:
+            _check_frame(frame)
+            plain = frame.as_subclass(Tensor).to(torch.float64)
+            sizes.add((plain.shape[-1], plain.shape[-2]))
+            valid = plain[FRAME_LAYOUT.depth] > 0
+            depth = plain[FRAME_LAYOUT.depth][valid]
+            depth_sum += float(depth.sum())
+            depth_sq += float((depth**2).sum())
+            xy_sq += float((plain[FRAME_LAYOUT.xy][:, valid] ** 2).sum())
+            count += depth.numel()
+        if count == 0:
+            raise ValueError("ChannelConfig.from_frames needs frames with measured (non-zero) depth")
+        mean = depth_sum / count
+        statistics: Dict[str, Any] = {
+            "depth_mean": round(mean, 3),
+            "depth_std": round(max(math.sqrt(max(depth_sq / count - mean**2, 0.0)), 1e-3), 3),
+            "xy_std": round(max(math.sqrt(xy_sq / (2 * count)), 1e-3), 3),
+        }
+        if len(sizes) == 1:
+            statistics["reference_size"] = sizes.pop()
+        return cls.parse(spec, **{**statistics, **kwargs})
 
     @property
     def spec(self) -> str:

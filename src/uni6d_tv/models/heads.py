@@ -8,7 +8,7 @@ mask RoI-pooled features) then :class:`ABCPredictor`. The predictors are per cla
 torchvision's box and mask predictors: the roi heads select the prediction of each RoI's label.
 """
 
-from typing import Tuple
+from typing import Sequence, Tuple
 
 import torch
 from torch import nn, Tensor
@@ -22,17 +22,37 @@ class RTPredictor(nn.Module):
     *Convention:* quaternions are ``(w, x, y, z)`` (scalar first) of the rotation ``R`` in
     ``x_cam = R x_obj + t``; translations are ``t`` in metres in the OpenCV camera frame.
 
-    The quaternion branch starts at the identity rotation for every class and the translation
-    branch at zero, with small weights (as torchvision initialises ``bbox_pred``), so the first
-    predictions are well defined and normalising the quaternion is stable.
+    The translation branch regresses ``t`` in units of the data's spread,
+    ``t = translation_mean + translation_scale * fc(x)``, as torchvision's box coder normalises
+    box deltas, so that the layer learns unit-sized outputs at the learning rate the rest of
+    the network uses. The quaternion branch starts at the identity rotation for every class and
+    the translation at ``translation_mean``, with small weights (as torchvision initialises
+    ``bbox_pred``), so the first predictions are well defined and normalising the quaternion
+    is stable.
 
     Args:
         in_channels (int): width of the shared representation.
         num_classes (int): number of classes, background included.
+        translation_mean (sequence of 3 floats): ``t`` of a zero output, metres.
+        translation_scale (sequence of 3 floats): metres per unit of output, per axis (> 0).
     """
 
-    def __init__(self, in_channels: int, num_classes: int):
+    def __init__(
+        self,
+        in_channels: int,
+        num_classes: int,
+        *,
+        translation_mean: Sequence[float] = (0.0, 0.0, 0.0),
+        translation_scale: Sequence[float] = (1.0, 1.0, 1.0),
+    ):
         super().__init__()
+        mean = torch.as_tensor(translation_mean, dtype=torch.float32)
+        scale = torch.as_tensor(translation_scale, dtype=torch.float32)
+        if mean.shape != (3,) or scale.shape != (3,) or not bool((scale > 0).all()):
+            raise ValueError(
+                f"translation_mean and translation_scale must be 3 floats, the scale positive (metres), "
+                f"got {translation_mean} and {translation_scale}"
+            )
         self.num_classes = num_classes
         self.quaternion = nn.Linear(in_channels, num_classes * 4)
         self.translation = nn.Linear(in_channels, num_classes * 3)
@@ -41,6 +61,8 @@ class RTPredictor(nn.Module):
             nn.init.zeros_(layer.bias)
         with torch.no_grad():
             self.quaternion.bias.view(num_classes, 4)[:, 0] = 1.0
+        self.register_buffer("translation_mean", mean)
+        self.register_buffer("translation_scale", scale)
 
     def forward(self, x: Tensor) -> Tuple[Tensor, Tensor]:
         """Predict every class's pose for each RoI.
@@ -56,7 +78,7 @@ class RTPredictor(nn.Module):
         quaternions = self.quaternion(x).view(-1, self.num_classes, 4)
         quaternions = quaternions / quaternions.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         translations = self.translation(x).view(-1, self.num_classes, 3)
-        return quaternions, translations
+        return quaternions, translations * self.translation_scale + self.translation_mean
 
 
 class ABCPredictor(nn.Module):

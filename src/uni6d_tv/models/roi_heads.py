@@ -163,6 +163,22 @@ class _RoIs(NamedTuple):
     matched_idxs: Optional[List[Tensor]]
 
 
+def _sample_rois(rois: _RoIs, per_image: int) -> Tuple[Tensor, _RoIs]:
+    """At most ``per_image`` random RoIs of each image, and their rows in the concatenated RoIs."""
+    rows, kept, start = [], [], 0
+    for boxes in rois.boxes:
+        keep = torch.randperm(len(boxes), device=boxes.device)[:per_image].sort().values
+        rows.append(keep + start)
+        kept.append(keep)
+        start += len(boxes)
+    subset = _RoIs(
+        boxes=[b[k] for b, k in zip(rois.boxes, kept)],
+        labels=[lab[k] for lab, k in zip(rois.labels, kept)],
+        matched_idxs=[m[k] for m, k in zip(rois.matched_idxs, kept)],
+    )
+    return torch.cat(rows), subset
+
+
 class Uni6DRoIHeads(RoIHeads):
     """Mask R-CNN's RoI heads with Uni6D's RT head and abc head.
 
@@ -189,6 +205,11 @@ class Uni6DRoIHeads(RoIHeads):
             frame; row 0, the background, unused). Needed for training; a checkpoint's are
             adopted on load.
         return_obj_coords (bool): run the abc head at inference and return ``obj_coords``.
+        rt_input_channels (sequence of int): network input channels that the RT head reads
+            RoI-aligned next to the pooled features; the input arrives in ``network_input``
+            before each forward (:class:`~uni6d_tv.models.Uni6D` sets it from its backbone's input).
+        abc_rois_per_image (int, optional): in training, the abc head runs on at most this many
+            of each image's positive RoIs, drawn at random; None runs it on all of them.
     """
 
     def __init__(
@@ -215,6 +236,8 @@ class Uni6DRoIHeads(RoIHeads):
         symmetric: Tensor,
         object_points: Optional[Tensor] = None,
         return_obj_coords: bool = False,
+        rt_input_channels: Sequence[int] = (),
+        abc_rois_per_image: Optional[int] = None,
     ):
         super().__init__(
             box_roi_pool,
@@ -241,6 +264,11 @@ class Uni6DRoIHeads(RoIHeads):
         self.abc_head = abc_head
         self.abc_predictor = abc_predictor
         self.return_obj_coords = return_obj_coords
+        if abc_rois_per_image is not None and abc_rois_per_image < 1:
+            raise ValueError(f"abc_rois_per_image must be None (all positive RoIs) or >= 1, got {abc_rois_per_image}")
+        self.abc_rois_per_image = abc_rois_per_image
+        self.rt_input_channels = list(rt_input_channels)
+        self.network_input: Optional[Tensor] = None
         self.register_buffer("symmetric", symmetric.to(torch.bool))
         self.register_buffer("object_points", object_points)
 
@@ -379,7 +407,18 @@ class Uni6DRoIHeads(RoIHeads):
         result: List[Dict[str, Tensor]],
     ) -> Dict[str, Tensor]:
         labels = torch.cat(rois.labels)
-        pose_features = self.rt_head(self.box_roi_pool(features, rois.boxes, image_shapes))
+        pooled = self.box_roi_pool(features, rois.boxes, image_shapes)
+        if self.rt_input_channels:
+            network_input, self.network_input = self.network_input, None
+            if network_input is None:
+                raise ValueError(
+                    f"the RT head reads network input channels {self.rt_input_channels}: set roi_heads.network_input "
+                    "to the [B, C, H, W] batched network input before calling the RoI heads (Uni6D does)"
+                )
+            # the box pooler's grid (sampling_ratio 2), on the unscaled input
+            geometry = roi_align(network_input[:, self.rt_input_channels], rois.boxes, pooled.shape[-2:], 1.0, 2)
+            pooled = torch.cat([pooled.flatten(1), geometry.flatten(1)], dim=1)
+        pose_features = self.rt_head(pooled)
         quaternions, translations = self.rt_predictor(pose_features)
         quaternions, translations = _select_class(quaternions, labels), _select_class(translations, labels)
         rotations = quaternion_to_rotation_matrix(quaternions)
@@ -408,6 +447,11 @@ class Uni6DRoIHeads(RoIHeads):
         targets: Optional[List[Dict[str, Tensor]]],
         result: List[Dict[str, Tensor]],
     ) -> Dict[str, Tensor]:
+        if self.training and self.abc_rois_per_image is not None:
+            # an auxiliary loss: a random subset of the RoIs estimates it without bias, and the
+            # head otherwise costs as much as a second mask head
+            rows, rois = _sample_rois(rois, self.abc_rois_per_image)
+            mask_features = mask_features[rows]
         coords = _select_class(self.abc_predictor(self.abc_head(mask_features)), torch.cat(rois.labels))
         if self.training:
             gt_coords = [t["obj_coords"] for t in targets]

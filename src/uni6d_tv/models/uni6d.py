@@ -8,7 +8,7 @@ import os
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Union
+from typing import Any, Callable, Dict, Optional, Tuple, Union
 from urllib.parse import urlparse
 
 import numpy as np
@@ -18,8 +18,8 @@ from torchvision.models import resnet18, ResNet18_Weights, resnet50, ResNet50_We
 from torchvision.models._api import register_model, WeightsEnum
 from torchvision.models._utils import _ovewrite_value_param
 from torchvision.models.detection.backbone_utils import _resnet_fpn_extractor, _validate_trainable_layers
-from torchvision.models.detection.faster_rcnn import TwoMLPHead
-from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.ops import misc as misc_nn_ops
 
 from ..frame import ChannelConfig
@@ -43,6 +43,8 @@ LOSS_WEIGHT_GROUPS = {
     "box": ("loss_classifier", "loss_box_reg"),
     "rpn": ("loss_objectness", "loss_rpn_box_reg"),
 }
+
+_COLOUR = ("red", "green", "blue")
 
 # model points beyond this (metres) are almost surely millimetres, as BOP stores them
 _MAX_MODEL_EXTENT_M = 10.0
@@ -198,11 +200,28 @@ class Uni6D(MaskRCNN):
         loss_weights (dict[str, float], optional): initial loss weights, keys of
             :meth:`set_loss_weights`; each defaults to 1.
         return_obj_coords (bool): also run the abc head at inference.
-        rt_head (nn.Module, optional): RT head shared layers; default a ``TwoMLPHead`` with 1024
-            features on the box RoI-pooled features.
-        rt_predictor (nn.Module, optional): default :class:`~uni6d_tv.models.heads.RTPredictor`.
-        abc_head (nn.Module, optional): default ``MaskRCNNHeads`` (four 3x3 conv, 256 channels).
+        rt_head (nn.Module, optional): RT head shared layers, on ``[K, (C + G) * R * R]``: the
+            box RoI-pooled features (``C = backbone.out_channels``, ``R`` the box pool's output
+            size) and, with ``rt_input_geometry``, the ``G`` RoI-aligned geometry channels;
+            default a ``TwoMLPHead`` with ``representation_size`` features.
+        rt_predictor (nn.Module, optional): default :class:`~uni6d_tv.models.heads.RTPredictor`
+            with ``representation_size`` inputs, regressing ``t`` around ``(0, 0,
+            channels.depth_mean)`` in units of ``(xy_std, xy_std, depth_std)``.
+        abc_head (nn.Module, optional): default ``MaskRCNNHeads`` with ``mask_head_layers``.
         abc_predictor (nn.Module, optional): default :class:`~uni6d_tv.models.heads.ABCPredictor`.
+        rt_input_geometry (bool): the RT head also reads the network input's non-colour
+            channels (depth, UV, XY, PE, normals: whichever ``channels`` has), RoI-aligned on
+            the same grid as the features. RoI-Align of the input keeps each cell's original
+            coordinates exactly, which the FPN features carry only once trained; the RT head
+            learns the translation far sooner (see CHANGELOG). False gives the paper's head.
+        abc_rois_per_image (int, optional): the abc head trains on at most this many random
+            positive RoIs per image (default 32 of the box sampler's up to 128); None trains it
+            on all of them, as the mask head. Its loss is an auxiliary one, and on every
+            positive RoI the head costs as much as a second mask head.
+        representation_size (int): width of the default box and RT heads' FC layers (1024 in
+            torchvision and the paper).
+        mask_head_layers (sequence of int): channels of the default mask and abc heads' 3x3
+            convolutions (four of 256 in torchvision and the paper).
         **kwargs: ``MaskRCNN`` parameters (``min_size``, ``max_size``, RPN and box parameters,
             ``mask_roi_pool``, ...).
     """
@@ -222,6 +241,10 @@ class Uni6D(MaskRCNN):
         rt_predictor: Optional[nn.Module] = None,
         abc_head: Optional[nn.Module] = None,
         abc_predictor: Optional[nn.Module] = None,
+        rt_input_geometry: bool = True,
+        abc_rois_per_image: Optional[int] = 32,
+        representation_size: int = 1024,
+        mask_head_layers: Sequence[int] = (256, 256, 256, 256),
         **kwargs: Any,
     ):
         channels = _as_channel_config(channels)
@@ -237,7 +260,23 @@ class Uni6D(MaskRCNN):
                 f"the backbone's first convolution takes {first_conv.in_channels} channels but the network input has "
                 f"{channels.describe()}; build the model with a uni6d_* builder or widen backbone.body.conv1"
             )
-        super().__init__(backbone, num_classes, **kwargs)
+        out_channels = backbone.out_channels
+        resolution = kwargs["box_roi_pool"].output_size[0] if kwargs.get("box_roi_pool") else 7
+        mask_head_layers = tuple(mask_head_layers)
+        if representation_size < 1 or not mask_head_layers or min(mask_head_layers) < 1:
+            raise ValueError(
+                f"representation_size must be >= 1 and mask_head_layers a non-empty sequence of positive widths, "
+                f"got {representation_size} and {mask_head_layers}"
+            )
+        # torchvision's default heads at the requested widths; heads passed in are used as given
+        if num_classes is not None and kwargs.get("box_predictor") is None:
+            kwargs.setdefault("box_head", TwoMLPHead(out_channels * resolution**2, representation_size))
+            kwargs["box_predictor"] = FastRCNNPredictor(representation_size, num_classes)
+            kwargs.setdefault("mask_head", MaskRCNNHeads(out_channels, mask_head_layers, 1))
+            kwargs.setdefault("mask_predictor", MaskRCNNPredictor(mask_head_layers[-1], 256, num_classes))
+            super().__init__(backbone, None, **kwargs)
+        else:
+            super().__init__(backbone, num_classes, **kwargs)
         base = self.roi_heads
         if num_classes is None:
             num_classes = base.box_predictor.cls_score.out_features
@@ -251,9 +290,16 @@ class Uni6D(MaskRCNN):
             _skip_resize=self.transform._skip_resize,
         )
 
-        out_channels = backbone.out_channels
-        representation_size = 1024
-        resolution = base.box_roi_pool.output_size[0]
+        geometry_channels = [i for i, name in enumerate(channels.names) if name not in _COLOUR] if rt_input_geometry else []
+        if rt_head is None:
+            rt_head = TwoMLPHead((out_channels + len(geometry_channels)) * resolution**2, representation_size)
+        if rt_predictor is None:
+            rt_predictor = RTPredictor(
+                representation_size,
+                num_classes,
+                translation_mean=(0.0, 0.0, channels.depth_mean),
+                translation_scale=(channels.xy_std, channels.xy_std, channels.depth_std),
+            )
         points = None if object_points is None else _object_points_tensor(object_points, num_classes, num_model_points)
         self.roi_heads = Uni6DRoIHeads(
             base.box_roi_pool,
@@ -270,16 +316,24 @@ class Uni6D(MaskRCNN):
             base.mask_roi_pool,
             base.mask_head,
             base.mask_predictor,
-            rt_head=rt_head if rt_head is not None else TwoMLPHead(out_channels * resolution**2, representation_size),
-            rt_predictor=rt_predictor if rt_predictor is not None else RTPredictor(representation_size, num_classes),
-            abc_head=abc_head if abc_head is not None else MaskRCNNHeads(out_channels, (256, 256, 256, 256), 1),
-            abc_predictor=abc_predictor if abc_predictor is not None else ABCPredictor(256, num_classes),
+            rt_head=rt_head,
+            rt_predictor=rt_predictor,
+            abc_head=abc_head if abc_head is not None else MaskRCNNHeads(out_channels, mask_head_layers, 1),
+            abc_predictor=abc_predictor if abc_predictor is not None else ABCPredictor(mask_head_layers[-1], num_classes),
             symmetric=_symmetric_mask(symmetric_classes, num_classes),
             object_points=points,
             return_obj_coords=return_obj_coords,
+            rt_input_channels=geometry_channels,
+            abc_rois_per_image=abc_rois_per_image,
         )
+        if geometry_channels:
+            # GeneralizedRCNN.forward hands the RoI heads the feature maps only
+            self.backbone.register_forward_pre_hook(self._hand_network_input)
         self._loss_weights = dict.fromkeys(LOSS_WEIGHT_GROUPS, 1.0)
         self.set_loss_weights(**dict(loss_weights or {}))
+
+    def _hand_network_input(self, backbone: nn.Module, args: Tuple[Tensor, ...]) -> None:
+        self.roi_heads.network_input = args[0]
 
     # --- losses ------------------------------------------------------------------------------
     @property
