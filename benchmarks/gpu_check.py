@@ -35,6 +35,7 @@ from uni6d_tv.datasets import BOPDataset, YCBV_CLASSES, YCBV_SYMMETRIC_IDS  # no
 from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
 from uni6d_tv.engine.data import collate_fn  # noqa: E402
 from uni6d_tv.engine.evaluate import DatasetClasses, evaluate  # noqa: E402
+from uni6d_tv.frame import ChannelConfig  # noqa: E402
 from uni6d_tv.models import uni6d_resnet18_fpn, uni6d_resnet50_fpn  # noqa: E402
 
 
@@ -77,8 +78,10 @@ _DRY_RUN_MODEL = dict(
 def build(args, dataset: BOPDataset, symmetric):
     builder = uni6d_resnet18_fpn if args.arch == "resnet18" else uni6d_resnet50_fpn
     height = args.size[1]
+    frames = (dataset[i][0] for i in range(0, len(dataset), max(len(dataset) // 16, 1)))
     return builder(
         **(_DRY_RUN_MODEL if args.dry_run else {}),
+        channels=ChannelConfig.from_frames(frames, reference_size=tuple(args.size)),
         weights_backbone=args.weights_backbone,
         num_classes=dataset.num_classes,
         object_points=dataset.object_points(),
@@ -182,8 +185,9 @@ def main(argv=None) -> None:
         lr=args.lr,
         warmup_epochs=min(1.0, epochs / 10),
         lr_milestones=(round(0.75 * epochs), round(0.9 * epochs)),
+        # λ0 rises only as the learning rate drops, as in the paper's recipe
         rt_weights=(1.0, 5.0, 10.0),
-        rt_weight_milestones=(0, round(0.3 * epochs), round(0.6 * epochs)),
+        rt_weight_milestones=(0, round(0.75 * epochs), round(0.9 * epochs)),
         grad_clip_norm=10.0,
         device=str(device),
         amp=True,

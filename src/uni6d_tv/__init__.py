@@ -18,7 +18,7 @@ from .models import (
 )
 from .tv_tensors import ObjectCoordinates, RGBDFrame
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "FRAME_LAYOUT",

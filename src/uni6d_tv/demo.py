@@ -32,7 +32,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from .datasets import BOPDataset
 from .engine import ModelSpec, TrainConfig, check_writable_dir, collate_fn, fit
-from .engine.cli_common import add_command_parser, json_object
+from .engine.cli_common import add_command_parser, json_object, positive_int
 from .engine.evaluate import DatasetClasses, pose_evaluator
 from .engine.overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png
 from .frame import ChannelConfig
@@ -734,6 +734,8 @@ def _write_reports(
         f"segm mAP {100 * coco['segm']['AP']:.1f} (AP50 {100 * coco['segm']['AP50']:.1f})"
     )
     times = ", ".join(f"{name} {_duration(value)}" for name, value in result.seconds.items())
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    times += f" ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load:.1f} at the end)"
     where = [f"  {name:<19} {path}" for name, path in paths.items()]
 
     text = "\n".join(
@@ -803,6 +805,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="same seed, same results (default 0)")
     parser.add_argument("--device", default="cpu", help="where to train: cpu (default), cuda, cuda:N")
     parser.add_argument("--workers", type=int, default=None, help="data processes (default: all cores)")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="torch threads (default: the cores that the load average leaves idle, at least 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide stage messages and progress bars")
     # any DemoSettings field as JSON, for experiments and tests (not a user-facing option)
@@ -826,11 +830,24 @@ def settings_from_args(args: argparse.Namespace) -> DemoSettings:
     return settings
 
 
+def idle_cores() -> int:
+    """The cores that the 1-minute load average leaves idle, at least 1.
+
+    Torch's threads wait for each other at every parallel region, so on cores that other
+    processes keep busy more threads are slower, not faster (BENCHMARKS.md measured a
+    training step at 0.8 s with 1 thread and 11 s with 2 on 2 cores beside another job).
+    """
+    cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    return max(1, min(cores, torch.get_num_threads(), cores - round(load)))
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the demo the parsed arguments describe and print its results and paths.
 
     Returns 0 when the model beats the baseline and 1 when it does not.
     """
+    torch.set_num_threads(args.threads or idle_cores())
     try:
         result = run_demo(
             args.out,

@@ -25,6 +25,8 @@ rebuild the model from it alone.
 """
 
 # CLI option -> TrainConfig field, for the options given as plain values
+# training frames whose depth statistics normalise the network input
+_STATISTICS_FRAMES = 16
 _CONFIG_OPTIONS = {
     "epochs": int, "batch_size": int, "workers": int, "lr": float, "momentum": float,
     "weight_decay": float, "warmup_epochs": float, "warmup_factor": float, "lr_gamma": float,
@@ -61,7 +63,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
     model = parser.add_argument_group("model (stored in the checkpoint)")
     model.add_argument("--arch", help="builder name (default uni6d_resnet50_fpn; uni6d_resnet18_fpn for CPUs)")
-    model.add_argument("--channels", help="network input: 'all' (default) or rgbd[+uv][+xy][+pe][+nrm]")
+    model.add_argument("--channels", help="network input: 'all' (default) or rgbd[+uv][+xy][+pe][+nrm]; normalised with the "
+                       f"depth statistics of {_STATISTICS_FRAMES} training frames")
     model.add_argument("--pe-dim", type=int, help="sinusoidal PE channels (multiple of 4, default 16)")
     model.add_argument("--num-points", type=int, help="model points per class for loss_rt (default 500)")
     model.add_argument("--weights-backbone", help="cached (default: ImageNet weights if torchvision's file is "
@@ -135,7 +138,10 @@ def _model_spec(args: argparse.Namespace, dataset):
     channel_kwargs = {"reference_size": (width, height)}
     if hasattr(args, "pe_dim"):
         channel_kwargs["pe_dim"] = args.pe_dim
-    channels = ChannelConfig.parse(getattr(args, "channels", "all"), **channel_kwargs)
+    # the input normalisation, and the RT head's translation scale, from the data's own depths
+    sample = sorted({round(i * (len(dataset) - 1) / (_STATISTICS_FRAMES - 1)) for i in range(_STATISTICS_FRAMES)})
+    frames = (dataset[i][0] for i in sample)
+    channels = ChannelConfig.from_frames(frames, getattr(args, "channels", "all"), **channel_kwargs)
     num_points = getattr(args, "num_points", 500)
     if getattr(dataset, "models", None) is None:
         raise ValueError(f"{dataset!r} has no object models: training needs each object's points")
