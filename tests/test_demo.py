@@ -12,6 +12,7 @@ import pytest
 import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
+from uni6d_tv import demo
 from uni6d_tv.demo import DemoSettings, MeanPoseBaseline, chordal_mean_rotation, run_demo, settings_from_args
 from uni6d_tv.engine import load_model
 from uni6d_tv.geometry import project, quaternion_to_rotation_matrix
@@ -220,3 +221,16 @@ def test_tiny_demo_end_to_end(tmp_path):
     model, spec, checkpoint = load_model(out / "train" / "last.pt", arch_prefix="uni6d")
     assert spec.arch == "uni6d_resnet18_fpn"
     assert checkpoint["metadata"]["class_names"][1] == DemoSettings.full().objects[0]
+
+
+@pytest.mark.parametrize("busy, cores, expected", [(0.1, 2, 2), (0.9, 2, 1), (1.6, 2, 1), (3.0, 8, 5), (9.0, 4, 1)])
+def test_idle_cores_leaves_the_busy_cores_alone(monkeypatch, busy, cores, expected):
+    monkeypatch.setattr(demo, "_busy_cores", lambda seconds: busy)
+    monkeypatch.setattr(demo.os, "cpu_count", lambda: cores)
+    monkeypatch.setattr(demo.torch, "get_num_threads", lambda: cores)
+    assert demo.idle_cores() == expected
+
+
+def test_busy_cores_measures_this_machine():
+    busy = demo._busy_cores(0.05)
+    assert 0.0 <= busy <= (os.cpu_count() or 1) + 1e-6

@@ -806,7 +806,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--device", default="cpu", help="where to train: cpu (default), cuda, cuda:N")
     parser.add_argument("--workers", type=int, default=None, help="data processes (default: all cores)")
     parser.add_argument("--threads", type=positive_int, default=None,
-                        help="torch threads (default: the cores that the load average leaves idle, at least 1)")
+                        help="torch threads (default: the cores other processes leave idle, at least 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide stage messages and progress bars")
     # any DemoSettings field as JSON, for experiments and tests (not a user-facing option)
@@ -830,16 +830,33 @@ def settings_from_args(args: argparse.Namespace) -> DemoSettings:
     return settings
 
 
-def idle_cores() -> int:
-    """The cores that the 1-minute load average leaves idle, at least 1.
+def _busy_cores(seconds: float) -> float:
+    """Cores kept busy by other processes: Linux's CPU counters over ``seconds``, else the
+    1-minute load average (which lags by about a minute)."""
+    def counters():
+        with open("/proc/stat") as f:
+            values = [int(v) for v in f.readline().split()[1:]]
+        return sum(values), values[3] + values[4]  # total, idle + iowait
+
+    try:
+        total, idle = counters()
+        time.sleep(seconds)
+        total_after, idle_after = counters()
+    except (OSError, ValueError, IndexError):
+        return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    elapsed = max(total_after - total, 1)
+    return (1.0 - (idle_after - idle) / elapsed) * (os.cpu_count() or 1)
+
+
+def idle_cores(seconds: float = 0.5) -> int:
+    """The cores that other processes leave idle now, at least 1.
 
     Torch's threads wait for each other at every parallel region, so on cores that other
     processes keep busy more threads are slower, not faster (BENCHMARKS.md measured a
     training step at 0.8 s with 1 thread and 11 s with 2 on 2 cores beside another job).
     """
     cores = os.cpu_count() or 1
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    return max(1, min(cores, torch.get_num_threads(), cores - round(load)))
+    return max(1, min(cores, torch.get_num_threads(), cores - round(_busy_cores(seconds))))
 
 
 def run(args: argparse.Namespace) -> int:
