@@ -33,7 +33,7 @@ from _common import load_average, print_header  # noqa: E402
 from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_CLASSES, YCBV_SYMMETRIC_IDS  # noqa: E402
 from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
-from uni6d_tv.engine.data import collate_fn  # noqa: E402
+from uni6d_tv.engine.data import collate_fn, spread_frames  # noqa: E402
 from uni6d_tv.engine.evaluate import DatasetClasses, evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
 from uni6d_tv.models import uni6d_resnet18_fpn, uni6d_resnet50_fpn  # noqa: E402
@@ -75,13 +75,12 @@ _DRY_RUN_MODEL = dict(
 )
 
 
-def build(args, dataset: BOPDataset, symmetric):
+def build(args, dataset: BOPDataset, symmetric, channels: ChannelConfig):
     builder = uni6d_resnet18_fpn if args.arch == "resnet18" else uni6d_resnet50_fpn
     height = args.size[1]
-    frames = (dataset[i][0] for i in range(0, len(dataset), max(len(dataset) // 16, 1)))
     return builder(
         **(_DRY_RUN_MODEL if args.dry_run else {}),
-        channels=ChannelConfig.from_frames(frames, reference_size=tuple(args.size)),
+        channels=channels,
         weights_backbone=args.weights_backbone,
         num_classes=dataset.num_classes,
         object_points=dataset.object_points(),
@@ -165,10 +164,11 @@ def main(argv=None) -> None:
     train = BOPDataset(train_root, "train_synt")
     test = BOPDataset(test_root, "train_synt", label_map=train.label_map)
     symmetric = symmetric_labels(train)
+    channels = ChannelConfig.from_frames(spread_frames(train, 16), reference_size=tuple(args.size))
 
     probe = TrainConfig(batch_size=args.batch_size, workers=args.workers, amp=True)
     torch.manual_seed(0)
-    per_step = seconds_per_step(build(args, train, symmetric), train, probe, device, steps=1 if args.dry_run else 12)
+    per_step = seconds_per_step(build(args, train, symmetric, channels), train, probe, device, steps=1 if args.dry_run else 12)
     # the probe's fresh RPN finds few objects; as it learns, the heads that run on positive RoIs
     # (mask, abc, RT) get more work, so the run is sized for steps up to 25 % slower
     steps = max(int(args.train_minutes * 60 / (1.25 * per_step)), 1)
@@ -196,7 +196,7 @@ def main(argv=None) -> None:
         progress=False,
     )
     torch.manual_seed(0)
-    model = build(args, train, symmetric)
+    model = build(args, train, symmetric, channels)
     train_started = time.perf_counter()
     fit(model, train, config, out_dir=args.out / "run")
     train_seconds = time.perf_counter() - train_started

@@ -85,7 +85,7 @@ class DemoSettings:
         rt_weights (tuple[float, ...]): λ0, the RT-loss weight, from each of ``rt_weight_milestones``.
         rt_weight_milestones (tuple[float, ...]): epochs at which each ``rt_weights`` value starts;
             as in the paper's recipe, λ0 rises only when the learning rate drops (raised at
-            the full rate, it set the RT head back: measured in the CHANGELOG).
+            the full rate, it set the RT head back: measured in BENCHMARKS.md).
         grad_clip_norm (float): gradient-norm clip, for a stable start from random weights.
         num_model_points (int): model points per class in ``loss_rt``.
         rpn_pre_nms_top_n (tuple[int, int]): RPN proposals kept before NMS (train, test).

@@ -27,6 +27,7 @@ __all__ = [
     "aspect_ratio_groups",
     "SkipBatches",
     "build_train_loader",
+    "spread_frames",
 ]
 
 
@@ -198,3 +199,10 @@ def build_train_loader(
     return DataLoader(
         dataset, batch_sampler=batch_sampler, num_workers=workers, collate_fn=collate_fn, generator=generator
     )
+
+
+def spread_frames(dataset: Dataset, count: int) -> Iterator[Any]:
+    """The frames of ``count`` samples spread evenly over ``dataset`` (all of a smaller one),
+    e.g. for :meth:`~uni6d_tv.frame.ChannelConfig.from_frames`."""
+    indices = sorted({round(i * (len(dataset) - 1) / max(count - 1, 1)) for i in range(count)})
+    return (dataset[i][0] for i in indices)

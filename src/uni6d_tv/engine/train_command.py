@@ -133,14 +133,14 @@ def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
 def _model_spec(args: argparse.Namespace, dataset):
     from ..frame import ChannelConfig
     from .checkpoint import ModelSpec
+    from .data import spread_frames
 
     height, width = dataset.get_height_and_width(0)
     channel_kwargs = {"reference_size": (width, height)}
     if hasattr(args, "pe_dim"):
         channel_kwargs["pe_dim"] = args.pe_dim
     # the input normalisation, and the RT head's translation scale, from the data's own depths
-    sample = sorted({round(i * (len(dataset) - 1) / (_STATISTICS_FRAMES - 1)) for i in range(_STATISTICS_FRAMES)})
-    frames = (dataset[i][0] for i in sample)
+    frames = spread_frames(dataset, _STATISTICS_FRAMES)
     channels = ChannelConfig.from_frames(frames, getattr(args, "channels", "all"), **channel_kwargs)
     num_points = getattr(args, "num_points", 500)
     if getattr(dataset, "models", None) is None:

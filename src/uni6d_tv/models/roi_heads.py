@@ -167,7 +167,7 @@ def _sample_rois(rois: _RoIs, per_image: int) -> Tuple[Tensor, _RoIs]:
     """At most ``per_image`` random RoIs of each image, and their rows in the concatenated RoIs."""
     rows, kept, start = [], [], 0
     for boxes in rois.boxes:
-        keep = torch.randperm(len(boxes), device=boxes.device)[:per_image].sort().values
+        keep = torch.randperm(len(boxes), device=boxes.device)[:per_image]
         rows.append(keep + start)
         kept.append(keep)
         start += len(boxes)

@@ -22,7 +22,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.ops import misc as misc_nn_ops
 
-from ..frame import ChannelConfig
+from ..frame import FRAME_LAYOUT, ChannelConfig
 from .heads import ABCPredictor, RTPredictor
 from .roi_heads import Uni6DRoIHeads
 from .transform import Uni6DTransform
@@ -43,8 +43,6 @@ LOSS_WEIGHT_GROUPS = {
     "box": ("loss_classifier", "loss_box_reg"),
     "rpn": ("loss_objectness", "loss_rpn_box_reg"),
 }
-
-_COLOUR = ("red", "green", "blue")
 
 # model points beyond this (metres) are almost surely millimetres, as BOP stores them
 _MAX_MODEL_EXTENT_M = 10.0
@@ -213,7 +211,7 @@ class Uni6D(MaskRCNN):
             channels (depth, UV, XY, PE, normals: whichever ``channels`` has), RoI-aligned on
             the same grid as the features. RoI-Align of the input keeps each cell's original
             coordinates exactly, which the FPN features carry only once trained; the RT head
-            learns the translation far sooner (see CHANGELOG). False gives the paper's head.
+            learns the translation far sooner (see BENCHMARKS.md). False gives the paper's head.
         abc_rois_per_image (int, optional): the abc head trains on at most this many random
             positive RoIs per image (default 32 of the box sampler's up to 128); None trains it
             on all of them, as the mask head. Its loss is an auxiliary one, and on every
@@ -290,7 +288,8 @@ class Uni6D(MaskRCNN):
             _skip_resize=self.transform._skip_resize,
         )
 
-        geometry_channels = [i for i, name in enumerate(channels.names) if name not in _COLOUR] if rt_input_geometry else []
+        # every network input channel after RGB carries geometry
+        geometry_channels = list(range(FRAME_LAYOUT.rgb.stop, channels.num_channels)) if rt_input_geometry else []
         if rt_head is None:
             rt_head = TwoMLPHead((out_channels + len(geometry_channels)) * resolution**2, representation_size)
         if rt_predictor is None:
