@@ -5,7 +5,9 @@ of a plane, seen by a pinhole camera, so depth, masks, boxes and object coordina
 """
 
 import io
+from concurrent.futures import ThreadPoolExecutor
 import math
+import threading
 import warnings
 
 import numpy as np
@@ -180,7 +182,7 @@ def test_rt_head_reads_the_roi_aligned_input_geometry(batch):
     assert model.roi_heads.rt_head.fc6.in_features == (256 + len(geometry)) * 7 * 7
     model.train()
     sum(model(frames, targets).values()).backward()
-    assert model.roi_heads.network_input is None  # consumed, not kept until the next pass
+    assert not hasattr(model.roi_heads, "network_input")  # an argument, never module state
     grad = model.roi_heads.rt_head.fc6.weight.grad
     assert grad[:, 256 * 49 :].abs().sum() > 0  # the geometry columns learn
     # the RoI heads on their own say what they miss
@@ -188,7 +190,6 @@ def test_rt_head_reads_the_roi_aligned_input_geometry(batch):
     features = model.backbone(images.tensors)
     model.eval()
     proposals, _ = model.rpn(images, features)
-    model.roi_heads.network_input = None
     with pytest.raises(ValueError, match="network_input"):
         model.roi_heads(features, proposals, images.image_sizes)
 
@@ -369,6 +370,26 @@ def test_eval_outputs(model, batch):
         q = out["quaternions"]
         torch.testing.assert_close(q.norm(dim=-1), torch.ones(n), atol=1e-5, rtol=0)
         assert (q[:, 0] >= 0).all()
+
+
+def test_one_eval_model_serves_four_threads_at_once(batch):
+    """Nothing of a pass is kept on the modules: concurrent calls give the sequential outputs."""
+    model = small_model().eval()
+    frames = [batch[0][0], batch[0][1], batch[0][0].flip(-1), batch[0][1].flip(-2)]
+    with torch.no_grad():
+        sequential = [model([f])[0] for f in frames]
+        barrier = threading.Barrier(len(frames))
+
+        def predict(frame):
+            barrier.wait()
+            return model([frame])[0]
+
+        with ThreadPoolExecutor(len(frames)) as pool:
+            concurrent = list(pool.map(predict, frames))
+    for seq, con in zip(sequential, concurrent):
+        assert seq.keys() == con.keys()
+        for key in seq:
+            torch.testing.assert_close(con[key], seq[key], rtol=0, atol=0, msg=key)
 
 
 def test_rotations_agree_with_quaternions_wxyz(model, batch):

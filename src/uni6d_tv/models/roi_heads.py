@@ -206,8 +206,8 @@ class Uni6DRoIHeads(RoIHeads):
             adopted on load.
         return_obj_coords (bool): run the abc head at inference and return ``obj_coords``.
         rt_input_channels (sequence of int): network input channels that the RT head reads
-            RoI-aligned next to the pooled features; the input arrives in ``network_input``
-            before each forward (:class:`~uni6d_tv.models.Uni6D` sets it from its backbone's input).
+            RoI-aligned next to the pooled features; :meth:`forward` then needs the batched
+            network input (:class:`~uni6d_tv.models.Uni6D` passes it).
         abc_rois_per_image (int, optional): in training, the abc head runs on at most this many
             of each image's positive RoIs, drawn at random; None runs it on all of them.
     """
@@ -268,7 +268,6 @@ class Uni6DRoIHeads(RoIHeads):
             raise ValueError(f"abc_rois_per_image must be None (all positive RoIs) or >= 1, got {abc_rois_per_image}")
         self.abc_rois_per_image = abc_rois_per_image
         self.rt_input_channels = list(rt_input_channels)
-        self.network_input: Optional[Tensor] = None
         self.register_buffer("symmetric", symmetric.to(torch.bool))
         self.register_buffer("object_points", object_points)
 
@@ -320,6 +319,7 @@ class Uni6DRoIHeads(RoIHeads):
         proposals: List[Tensor],
         image_shapes: List[Tuple[int, int]],
         targets: Optional[List[Dict[str, Tensor]]] = None,
+        network_input: Optional[Tensor] = None,
     ) -> Tuple[List[Dict[str, Tensor]], Dict[str, Tensor]]:
         """Detect, segment and estimate poses (see the class docstring for the outputs).
 
@@ -329,6 +329,8 @@ class Uni6DRoIHeads(RoIHeads):
             image_shapes (list[tuple[int, int]]): per image, the resized ``(H, W)``.
             targets (list[dict[str, Tensor]], optional): training targets, with the keys of
                 :class:`~uni6d_tv.models.Uni6D`.
+            network_input (Tensor, optional): ``[B, C, H, W]`` the batched, normalised network
+                input the features were computed from; needed when ``rt_input_channels`` is set.
 
         Returns:
             tuple[list[dict[str, Tensor]], dict[str, Tensor]]: detections (empty in training)
@@ -361,7 +363,7 @@ class Uni6DRoIHeads(RoIHeads):
 
         mask_features = self.mask_roi_pool(features, rois.boxes, image_shapes)
         losses.update(self._forward_mask(mask_features, rois, targets, result))
-        losses.update(self._forward_pose(features, rois, image_shapes, targets, result))
+        losses.update(self._forward_pose(features, rois, image_shapes, targets, result, network_input))
         if self.training or self.return_obj_coords:
             losses.update(self._forward_abc(mask_features, rois, targets, result))
         return result, losses
@@ -405,15 +407,15 @@ class Uni6DRoIHeads(RoIHeads):
         image_shapes: List[Tuple[int, int]],
         targets: Optional[List[Dict[str, Tensor]]],
         result: List[Dict[str, Tensor]],
+        network_input: Optional[Tensor],
     ) -> Dict[str, Tensor]:
         labels = torch.cat(rois.labels)
         pooled = self.box_roi_pool(features, rois.boxes, image_shapes)
         if self.rt_input_channels:
-            network_input, self.network_input = self.network_input, None
             if network_input is None:
                 raise ValueError(
-                    f"the RT head reads network input channels {self.rt_input_channels}: set roi_heads.network_input "
-                    "to the [B, C, H, W] batched network input before calling the RoI heads (Uni6D does)"
+                    f"the RT head reads network input channels {self.rt_input_channels}: pass network_input, the "
+                    "[B, C, H, W] batched network input, to the RoI heads (Uni6D.forward does)"
                 )
             # the box pooler's grid (sampling_ratio 2), on the unscaled input
             geometry = roi_align(network_input[:, self.rt_input_channels], rois.boxes, pooled.shape[-2:], 1.0, 2)

@@ -8,7 +8,7 @@ import os
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 from urllib.parse import urlparse
 
 import numpy as np
@@ -325,14 +325,8 @@ class Uni6D(MaskRCNN):
             rt_input_channels=geometry_channels,
             abc_rois_per_image=abc_rois_per_image,
         )
-        if geometry_channels:
-            # GeneralizedRCNN.forward hands the RoI heads the feature maps only
-            self.backbone.register_forward_pre_hook(self._hand_network_input)
         self._loss_weights = dict.fromkeys(LOSS_WEIGHT_GROUPS, 1.0)
         self.set_loss_weights(**dict(loss_weights or {}))
-
-    def _hand_network_input(self, backbone: nn.Module, args: Tuple[Tensor, ...]) -> None:
-        self.roi_heads.network_input = args[0]
 
     # --- losses ------------------------------------------------------------------------------
     @property
@@ -378,8 +372,14 @@ class Uni6D(MaskRCNN):
         self.roi_heads.return_obj_coords = bool(value)
 
     # --- forward -----------------------------------------------------------------------------
-    def forward(self, images, targets=None):
+    def forward(
+        self, images: List[Tensor], targets: Optional[List[Dict[str, Tensor]]] = None
+    ) -> Union[Dict[str, Tensor], List[Dict[str, Tensor]]]:
         """Train (weighted losses) or predict; see the class docstring.
+
+        The steps are ``GeneralizedRCNN.forward``'s, except that the RoI heads also receive the
+        batched network input (their RT head reads its geometry channels). It is passed as an
+        argument, never kept on a module, so one model serves several threads at once.
 
         Args:
             images (list[Tensor]): ``[8, H, W]`` ``encode_rgbd`` frames.
@@ -389,11 +389,30 @@ class Uni6D(MaskRCNN):
             dict[str, Tensor] or list[dict[str, Tensor]]: weighted losses in training,
             detections in eval mode.
         """
-        output = super().forward(images, targets)
+        # torchvision's own checks, with its AssertionError, so code written for MaskRCNN still catches them
+        if self.training:
+            torch._assert(targets is not None, "targets should not be none when in training mode")
+            for index, target in enumerate(targets):
+                boxes = target["boxes"]
+                torch._assert(
+                    isinstance(boxes, Tensor) and boxes.ndim == 2 and boxes.shape[-1] == 4,
+                    f"Expected target boxes to be a tensor of shape [N, 4], got {getattr(boxes, 'shape', type(boxes))} "
+                    f"in targets[{index}].",
+                )
+        original_image_sizes: List[Tuple[int, int]] = [(img.shape[-2], img.shape[-1]) for img in images]
+        batch, targets = self.transform(images, targets)
+        if targets is not None:
+            _check_degenerate_boxes(targets)
+        features = self.backbone(batch.tensors)
+        proposals, proposal_losses = self.rpn(batch, features, targets)
+        detections, detector_losses = self.roi_heads(
+            features, proposals, batch.image_sizes, targets, network_input=batch.tensors
+        )
         if not self.training:
-            return output
+            return self.transform.postprocess(detections, batch.image_sizes, original_image_sizes)
+        losses = {**detector_losses, **proposal_losses}
         weight_of = {loss: self._loss_weights[group] for group, losses in LOSS_WEIGHT_GROUPS.items() for loss in losses}
-        return {name: value * weight_of.get(name, 1.0) for name, value in output.items()}
+        return {name: value * weight_of.get(name, 1.0) for name, value in losses.items()}
 
     # --- checkpoints -------------------------------------------------------------------------
     def get_extra_state(self) -> Dict[str, Any]:
@@ -410,6 +429,19 @@ class Uni6D(MaskRCNN):
                 f"(ChannelConfig(**{saved.to_dict()})), but this model has {self.channels.describe()} "
                 f"(ChannelConfig(**{self.channels.to_dict()})). Build the model with channels=ChannelConfig(**"
                 f"{saved.to_dict()}) to load it."
+            )
+
+
+def _check_degenerate_boxes(targets: List[Dict[str, Tensor]]) -> None:
+    """torchvision's check, after the transform: every box has a positive width and height."""
+    for index, target in enumerate(targets):
+        boxes = target["boxes"]
+        degenerate = (boxes[:, 2:] <= boxes[:, :2]).any(dim=1)
+        if degenerate.any():
+            torch._assert(
+                False,
+                "All bounding boxes should have positive height and width. "
+                f"Found invalid box {boxes[degenerate][0].tolist()} for target at index {index}.",
             )
 
 
