@@ -298,21 +298,21 @@ def test_multiscale_training_min_size_tuple(batch):
 
 def test_training_without_targets_raises(model, batch):
     model.train()
-    with pytest.raises(AssertionError):
+    with pytest.raises(TypeError, match="needs targets in training"):
         model(batch[0])
 
 
 @pytest.mark.parametrize("boxes", [torch.rand(4), torch.rand(1, 5)])
 def test_bad_box_shapes_raise(model, batch, boxes):
     model.train()
-    with pytest.raises(AssertionError):
-        model(batch[0][:1], [{"boxes": boxes}])
+    with pytest.raises(ValueError, match=r"targets\[0\]\['boxes'\] must be \[N, 4\]"):
+        model(batch[0][:1], [dict(batch[1][0], boxes=boxes)])
 
 
 def test_degenerate_boxes_raise(model, batch):
     model.train()
     target = dict(batch[1][1], boxes=torch.tensor([[10.0, 20.0, 10.0, 40.0]]))
-    with pytest.raises(AssertionError, match="positive height and width"):
+    with pytest.raises(ValueError, match="positive height and width"):
         model(batch[0][1:], [target])
 
 

@@ -14,6 +14,7 @@ centres (see :mod:`uni6d_tv.geometry`).
 from __future__ import annotations
 
 import math
+import numbers
 import warnings
 from dataclasses import asdict, dataclass
 from typing import Any, Dict, Iterable, Optional, Tuple
@@ -26,6 +27,11 @@ from .geometry import backproject, check_intrinsics, depth_normals, pixel_grid, 
 from .tv_tensors import RGBDFrame
 
 __all__ = ["FrameLayout", "FRAME_LAYOUT", "ChannelConfig", "encode_rgbd", "network_input", "frame_points"]
+
+# ChannelConfig's limits: more PE channels than this add near-duplicate frequencies at the cost
+# of a wider first convolution; no camera has a side beyond MAX_REFERENCE_SIZE pixels
+MAX_PE_DIM = 512
+MAX_REFERENCE_SIZE = 100_000
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -81,12 +87,18 @@ class ChannelConfig:
     Args:
         uv (bool): add the original pixel coordinates.
         xy (bool): add the inverse-projected coordinates.
-        pe_dim (int): number of sinusoidal PE channels (multiple of 4); 0 disables PE.
+        pe_dim (int): number of sinusoidal PE channels (multiple of 4, at most ``MAX_PE_DIM``
+            = 512); 0 disables PE.
         normals (bool): add camera-facing depth normals.
-        reference_size (tuple[int, int]): (width, height) the UV normalisation assumes.
-        depth_mean (float): depth normalisation mean, metres.
-        depth_std (float): depth normalisation std, metres.
-        xy_std (float): XY normalisation std, metres.
+        reference_size (tuple[int, int]): (width, height) the UV normalisation assumes, whole
+            pixels in ``[1, 100000]``.
+        depth_mean (float): depth normalisation mean, metres (finite).
+        depth_std (float): depth normalisation std, metres (finite, > 0).
+        xy_std (float): XY normalisation std, metres (finite, > 0).
+
+    Raises:
+        TypeError: a field of the wrong type (e.g. ``pe_dim=16.0``, ``uv="yes"``).
+        ValueError: a field out of its range.
     """
 
     uv: bool = True
@@ -99,16 +111,42 @@ class ChannelConfig:
     xy_std: float = 0.3
 
     def __post_init__(self):
-        if self.pe_dim < 0 or self.pe_dim % 4:
-            raise ValueError(f"pe_dim must be 0 (off) or a positive multiple of 4, got {self.pe_dim}")
-        object.__setattr__(self, "reference_size", tuple(int(s) for s in self.reference_size))
+        for name in ("uv", "xy", "normals"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"ChannelConfig.{name} must be a bool, got {type(getattr(self, name)).__name__}")
+            object.__setattr__(self, name, bool(getattr(self, name)))
+        pe_dim = self.pe_dim
+        if isinstance(pe_dim, bool) or not isinstance(pe_dim, numbers.Integral):
+            raise TypeError(f"ChannelConfig.pe_dim must be an int, got {type(pe_dim).__name__} {pe_dim!r}")
+        if not 0 <= pe_dim <= MAX_PE_DIM or pe_dim % 4:
+            raise ValueError(
+                f"pe_dim must be 0 (off) or a positive multiple of 4 up to {MAX_PE_DIM}, got {pe_dim}"
+            )
+        object.__setattr__(self, "pe_dim", int(pe_dim))
+        object.__setattr__(self, "reference_size", _reference_size(self.reference_size))
+        for name, positive in (("depth_mean", False), ("depth_std", True), ("xy_std", True)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise TypeError(f"ChannelConfig.{name} must be a number (metres), got {type(value).__name__} {value!r}")
+            value = float(value)
+            if not math.isfinite(value) or (positive and value <= 0):
+                expected = "a finite positive number" if positive else "a finite number"
+                raise ValueError(f"ChannelConfig.{name} must be {expected} (metres), got {value}")
+            object.__setattr__(self, name, value)
 
     # --- construction from short specs, as the ablations name them ---------------------------
     _SPEC_PARTS = ("uv", "xy", "pe", "nrm")
 
     @classmethod
     def parse(cls, spec: str, **kwargs: Any) -> "ChannelConfig":
-        """Build a config from ``"rgbd"``, ``"all"`` or ``"rgbd+uv+xy+pe+nrm"`` style specs."""
+        """Build a config from ``"rgbd"``, ``"all"`` or ``"rgbd+uv+xy+pe+nrm"`` style specs.
+
+        Raises:
+            TypeError: ``spec`` is not a string.
+            ValueError: an unknown spec.
+        """
+        if not isinstance(spec, str):
+            raise TypeError(f"channel spec must be a string like 'rgbd+uv+pe' or 'all', got {type(spec).__name__}")
         parts = [p.strip().lower() for p in spec.split("+") if p.strip()]
         if parts == ["all"]:
             parts = ["rgbd", *cls._SPEC_PARTS]
@@ -218,6 +256,21 @@ class ChannelConfig:
         return f"{self.num_channels} channels ({self.spec}): {', '.join(self.names)}"
 
 
+def _reference_size(size: Any) -> Tuple[int, int]:
+    """``size`` as ``(width, height)`` ints in ``[1, MAX_REFERENCE_SIZE]``, or a clear error."""
+    if isinstance(size, (str, bytes)) or not isinstance(size, Iterable):
+        raise TypeError(f"ChannelConfig.reference_size must be (width, height) in pixels, got {size!r}")
+    values = tuple(size)
+    if len(values) != 2 or not all(isinstance(s, numbers.Real) and not isinstance(s, bool) for s in values):
+        raise TypeError(f"ChannelConfig.reference_size must be (width, height) in pixels, got {size!r}")
+    if not all(math.isfinite(s) and float(s).is_integer() and 1 <= s <= MAX_REFERENCE_SIZE for s in values):
+        raise ValueError(
+            f"ChannelConfig.reference_size must be whole pixel counts (width, height) in [1, {MAX_REFERENCE_SIZE}], "
+            f"got {values}"
+        )
+    return int(values[0]), int(values[1])
+
+
 def _check_frame(frames: Tensor) -> None:
     if frames.ndim < 3 or frames.shape[-3] != FRAME_LAYOUT.num_channels:
         raise ValueError(
@@ -294,6 +347,9 @@ def _rgb_chw(rgb: Any) -> Tensor:
     if not chw.is_floating_point():
         raise ValueError(f"rgb must be uint8 (0-255) or float (0-1), got dtype {chw.dtype}")
     chw = chw.to(torch.float32)
+    if not torch.isfinite(chw).all():
+        bad = int((~torch.isfinite(chw)).sum())
+        raise ValueError(f"float rgb must hold finite values in [0, 1], got {bad} NaN/inf values")
     if chw.numel() and (chw.min() < 0 or chw.max() > 1.0 + 1e-3):
         raise ValueError(
             f"float rgb must lie in [0, 1], got values in [{chw.min():.3g}, {chw.max():.3g}]; "
@@ -302,15 +358,28 @@ def _rgb_chw(rgb: Any) -> Tensor:
     return chw
 
 
-def _depth_metres(depth: Any, depth_scale: Optional[float], max_depth: float) -> Tensor:
+def _positive_number(value: Any, name: str, meaning: str) -> float:
+    """``value`` as a float, or a TypeError / ValueError unless it is a finite positive real number."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number ({meaning}), got {type(value).__name__} {value!r}")
+    value = float(value)
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite positive number ({meaning}), got {value}")
+    return value
+
+
+def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, max_depth: float) -> Tensor:
+    min_depth = _positive_number(min_depth, "min_depth", "the smallest plausible median depth, metres")
+    max_depth = _positive_number(max_depth, "max_depth", "the largest plausible median depth, metres")
+    if min_depth >= max_depth:
+        raise ValueError(f"min_depth={min_depth} must be below max_depth={max_depth} (metres)")
     depth = _as_tensor(depth, "depth")
     if depth.ndim == 3 and depth.shape[0] == 1:
         depth = depth[0]
     if depth.ndim != 2:
         raise ValueError(f"depth must be [H, W] or [1, H, W], got shape {tuple(depth.shape)}")
     if depth_scale is not None:
-        if not depth_scale > 0:
-            raise ValueError(f"depth_scale must be positive (metres per depth unit), got {depth_scale}")
+        depth_scale = _positive_number(depth_scale, "depth_scale", "metres per depth unit, e.g. 0.001")
         depth = depth.to(torch.float64) * depth_scale
     elif not depth.is_floating_point():
         raise ValueError(
@@ -336,7 +405,40 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], max_depth: float) ->
             f"depth median {median:.4g} is beyond max_depth={max_depth} m: it looks like millimetres "
             "(or raw sensor units). Expected metres; pass depth_scale=0.001 for millimetres."
         )
+    if median < min_depth:
+        raise ValueError(
+            f"depth median {median:.4g} m is below min_depth={min_depth} m: depth_scale (or the depth's unit) "
+            "looks wrong. Expected metres; pass depth_scale=0.001 for millimetre images."
+        )
     return depth
+
+
+# the pinhole K encode_rgbd accepts, relative to the image size S = max(H, W)
+_FOCAL_RANGE = (0.01, 100.0)  # fx, fy in [0.01 S, 100 S]: fields of view from ~178 to ~0.6 degrees
+_PRINCIPAL_POINT_MARGIN = 2.0  # cx in [-2 W, 3 W], cy in [-2 H, 3 H]
+_MAX_SKEW = 1.0  # |K[0, 1]| <= fx: image axes at least 45 degrees apart
+
+
+def _check_plausible_intrinsics(K: Tensor, height: int, width: int) -> None:
+    size = max(height, width)
+    fx, fy, cx, cy, skew = (K[0, 0].item(), K[1, 1].item(), K[0, 2].item(), K[1, 2].item(), K[0, 1].item())
+    low, high = _FOCAL_RANGE[0] * size, _FOCAL_RANGE[1] * size
+    if not (low <= fx <= high and low <= fy <= high):
+        raise ValueError(
+            f"K's focal lengths fx={fx:.4g}, fy={fy:.4g} are implausible for a {width}x{height} image: expected "
+            f"pixels in [{low:.4g}, {high:.4g}] ({_FOCAL_RANGE[0]} to {_FOCAL_RANGE[1]} times the longer side)"
+        )
+    m = _PRINCIPAL_POINT_MARGIN
+    if not (-m * width <= cx <= (1 + m) * width and -m * height <= cy <= (1 + m) * height):
+        raise ValueError(
+            f"K's principal point (cx, cy) = ({cx:.4g}, {cy:.4g}) is implausible for a {width}x{height} image: "
+            f"expected cx in [{-m * width:.4g}, {(1 + m) * width:.4g}] and cy in [{-m * height:.4g}, "
+            f"{(1 + m) * height:.4g}] pixels (the image widened by {m:g} image sizes each side)"
+        )
+    if abs(skew) > _MAX_SKEW * fx:
+        raise ValueError(
+            f"K's skew K[0, 1]={skew:.4g} is implausible: expected |skew| <= {_MAX_SKEW} fx = {_MAX_SKEW * fx:.4g}"
+        )
 
 
 def encode_rgbd(
@@ -345,6 +447,7 @@ def encode_rgbd(
     K: Any,
     *,
     depth_scale: Optional[float] = None,
+    min_depth: float = 0.01,
     max_depth: float = 20.0,
 ) -> RGBDFrame:
     """Encode one RGB-D image into the model's projection-safe input frame.
@@ -355,18 +458,29 @@ def encode_rgbd(
             ``depth_scale``. 0, NaN and inf mean missing.
         K (Tensor, ndarray or nested list): ``[3, 3]`` intrinsics of this image.
         depth_scale (float, optional): metres per raw depth unit, for integer depth images.
+        min_depth (float): the smallest plausible median depth (of the measured pixels) in
+            metres, after ``depth_scale``; a smaller median is taken as a wrong ``depth_scale``
+            or unit (e.g. ``1e-6`` for millimetres).
         max_depth (float): the largest plausible median depth in metres; a larger median is
             taken as depth in the wrong unit.
+
+    The intrinsics must be a plausible pinhole camera for the image size ``S = max(H, W)``:
+    focal lengths ``fx, fy`` in ``[0.01 S, 100 S]`` pixels (fields of view of about 178 down to
+    0.6 degrees), a principal point within the image widened by two image sizes on each side
+    (``cx`` in ``[-2 W, 3 W]``, ``cy`` in ``[-2 H, 3 H]``) and a skew ``|K[0, 1]| <= fx`` (image
+    axes at least 45 degrees apart).
 
     Returns:
         RGBDFrame: ``[8, H, W]`` float32 with the channels of ``FRAME_LAYOUT``.
 
     Raises:
-        ValueError: wrong shapes, sizes that differ between rgb and depth, invalid K, depth in
-            an implausible unit, negative depth or depth with no valid pixel.
+        ValueError: wrong shapes, sizes that differ between rgb and depth, NaN or out-of-range
+            RGB, invalid or implausible K, depth in an implausible unit, negative depth or depth
+            with no valid pixel.
+        TypeError: a ``depth_scale``, ``min_depth`` or ``max_depth`` that is not a number.
     """
     rgb = _rgb_chw(rgb)
-    depth = _depth_metres(depth, depth_scale, max_depth)
+    depth = _depth_metres(depth, depth_scale, min_depth, max_depth)
     K = check_intrinsics(_as_tensor(K, "K").to(torch.float64))
     if K.shape != (3, 3):
         raise ValueError(f"K must be a single 3x3 matrix, got shape {tuple(K.shape)}")
@@ -376,6 +490,7 @@ def encode_rgbd(
             "they must be registered images of the same size"
         )
     height, width = depth.shape
+    _check_plausible_intrinsics(K, height, width)
     u, v = pixel_grid(height, width, dtype=torch.float64, device=depth.device)
     xyz = backproject(depth.to(torch.float64), u, v, K).to(torch.float32)
     frame = torch.cat((rgb, depth[None], u[None].float(), v[None].float(), xyz[:2]), dim=0)

@@ -47,6 +47,7 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
     "build_model",
+    "check_model_kwargs",
     "load_model",
     "load_state",
     "check_writable_dir",
@@ -152,21 +153,149 @@ def _summary(value: Any) -> str:
     return repr(value)
 
 
-def build_model(spec: ModelSpec, **overrides: Any) -> nn.Module:
-    """``torchvision.models.get_model(spec.arch, **spec.kwargs, **overrides)``.
+# Sane ranges of the builder kwargs that size the network or steer detection, checked before
+# anything is allocated: a checkpoint's spec is data, and representation_size=10**9 would ask
+# for terabytes. Each entry: (kind, low, high); "int" and "float" are inclusive ranges.
+_PROBABILITY = ("float", 0.0, 1.0)
+_COUNT = ("int", 1, 100_000)
+_KWARG_RANGES: Dict[str, Tuple[str, float, float]] = {
+    "num_classes": ("int", 2, 10_000),
+    "representation_size": ("int", 1, 16_384),
+    "mask_head_layers": ("ints", 1, 4_096),
+    "num_model_points": _COUNT,
+    "abc_rois_per_image": _COUNT,
+    "trainable_backbone_layers": ("int", 0, 5),
+    "min_size": ("ints", 1, 10_000),
+    "max_size": ("int", 1, 10_000),
+    "rpn_pre_nms_top_n_train": _COUNT,
+    "rpn_pre_nms_top_n_test": _COUNT,
+    "rpn_post_nms_top_n_train": _COUNT,
+    "rpn_post_nms_top_n_test": _COUNT,
+    "rpn_batch_size_per_image": _COUNT,
+    "box_batch_size_per_image": _COUNT,
+    "box_detections_per_img": _COUNT,
+    "rpn_nms_thresh": _PROBABILITY,
+    "rpn_fg_iou_thresh": _PROBABILITY,
+    "rpn_bg_iou_thresh": _PROBABILITY,
+    "rpn_positive_fraction": _PROBABILITY,
+    "rpn_score_thresh": _PROBABILITY,
+    "box_score_thresh": _PROBABILITY,
+    "box_nms_thresh": _PROBABILITY,
+    "box_fg_iou_thresh": _PROBABILITY,
+    "box_bg_iou_thresh": _PROBABILITY,
+    "box_positive_fraction": _PROBABILITY,
+    "return_obj_coords": ("bool", 0, 1),
+    "rt_input_geometry": ("bool", 0, 1),
+}
+# kwargs whose None means "the default" (or "all", for abc_rois_per_image)
+_NONE_ALLOWED = {"num_classes", "abc_rois_per_image", "trainable_backbone_layers"}
+
+
+def _accepted_kwargs(builder: Any) -> Optional[Dict[str, Any]]:
+    """The keywords ``builder`` accepts, with their defaults: its own and, where it forwards
+    ``**kwargs`` to the model it returns, those of that model's constructors (down to
+    ``GeneralizedRCNN``, whose arguments the detectors fill themselves); None when unknown."""
+    import inspect
+
+    from torchvision.models.detection.generalized_rcnn import GeneralizedRCNN
+
+    def named(parameters: Mapping[str, inspect.Parameter]) -> Dict[str, Any]:
+        plain = (inspect.Parameter.VAR_KEYWORD, inspect.Parameter.VAR_POSITIONAL)
+        return {n: p.default for n, p in parameters.items() if n != "self" and p.kind not in plain}
+
+    signature = inspect.signature(builder)
+    accepted = named(signature.parameters)
+    if not any(p.kind == p.VAR_KEYWORD for p in signature.parameters.values()):
+        return accepted
+    model_class = signature.return_annotation
+    if isinstance(model_class, str):
+        model_class = getattr(builder, "__globals__", {}).get(model_class)
+    if not isinstance(model_class, type) or not issubclass(model_class, nn.Module):
+        return None
+    for cls in model_class.__mro__:
+        if cls in (GeneralizedRCNN, nn.Module):
+            break
+        if "__init__" in vars(cls):
+            accepted = {**named(inspect.signature(cls.__init__).parameters), **accepted}
+    accepted.pop("backbone", None)
+    return accepted
+
+
+def _check_range(name: str, value: Any) -> None:
+    if value is None and name in _NONE_ALLOWED:
+        return
+    kind, low, high = _KWARG_RANGES[name]
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise TypeError(f"model kwarg {name}={value!r} must be True or False")
+        return
+    if kind == "ints":
+        values = [value] if isinstance(value, int) and not isinstance(value, bool) else value
+        if not isinstance(values, (list, tuple)) or not values or len(values) > 16:
+            raise TypeError(f"model kwarg {name}={value!r} must be an int or a list of 1 to 16 ints in [{low}, {high}]")
+        for item in values:
+            _check_range_value(name, item, "int", low, high)
+        return
+    _check_range_value(name, value, kind, low, high)
+
+
+def _check_range_value(name: str, value: Any, kind: str, low: float, high: float) -> None:
+    number_type = int if kind == "int" else (int, float)
+    if isinstance(value, bool) or not isinstance(value, number_type):
+        raise TypeError(f"model kwarg {name}={value!r} must be {'an int' if kind == 'int' else 'a number'}")
+    if not low <= value <= high:  # also False for NaN
+        raise ValueError(f"model kwarg {name}={value!r} is out of range: expected {kind} in [{low}, {high}]")
+
+
+def check_model_kwargs(arch: str, kwargs: Mapping[str, Any]) -> None:
+    """Check a builder's kwargs (e.g. a checkpoint's ``model_spec``) before it allocates anything.
+
+    Every name must be one the builder accepts (its signature, and that of the model class it
+    passes ``**kwargs`` to), and the network sizes and detection thresholds must lie in sane
+    ranges: widths up to 16384, counts up to 100000, image sizes up to 10000 pixels,
+    thresholds and fractions in [0, 1], each background IoU threshold at most its foreground one.
 
     Raises:
-        ValueError: an architecture no builder is registered for.
+        ValueError: an unknown architecture or kwarg, or a value out of its range.
+        TypeError: a value of the wrong type.
     """
     import torchvision
 
-    if spec.arch.startswith("uni6d"):
+    if arch.startswith("uni6d"):
         importlib.import_module("uni6d_tv.models")  # registers the Uni6D builders
     available = torchvision.models.list_models()
-    if spec.arch not in available:
+    if arch not in available:
         uni6d = [name for name in available if name.startswith("uni6d")]
-        raise ValueError(f"unknown architecture {spec.arch!r}; the Uni6D builders are {uni6d}")
-    return torchvision.models.get_model(spec.arch, **{**spec.kwargs, **overrides})
+        raise ValueError(f"unknown architecture {arch!r}; the Uni6D builders are {uni6d}")
+    accepted = _accepted_kwargs(torchvision.models.get_model_builder(arch))
+    if accepted is not None:
+        unknown = sorted(set(kwargs) - set(accepted))
+        if unknown:
+            raise ValueError(f"{arch} takes no argument(s) {unknown}; it accepts {sorted(accepted)}")
+    for name, value in kwargs.items():
+        if name in _KWARG_RANGES:
+            _check_range(name, value)
+    for stage in ("rpn", "box"):
+        keys = (f"{stage}_fg_iou_thresh", f"{stage}_bg_iou_thresh")
+        fg, bg = (kwargs.get(key, (accepted or {}).get(key)) for key in keys)
+        if isinstance(fg, (int, float)) and isinstance(bg, (int, float)) and bg > fg:
+            raise ValueError(f"model kwarg {stage}_bg_iou_thresh={bg} must not exceed {stage}_fg_iou_thresh={fg}")
+
+
+def build_model(spec: ModelSpec, **overrides: Any) -> nn.Module:
+    """``torchvision.models.get_model(spec.arch, **spec.kwargs, **overrides)``, after
+    :func:`check_model_kwargs`.
+
+    Raises:
+        ValueError: an architecture no builder is registered for, or kwargs that
+            :func:`check_model_kwargs` refuses.
+        TypeError: kwargs of the wrong type.
+    """
+    import torchvision
+
+    kwargs = {**spec.kwargs, **overrides}
+    check_model_kwargs(spec.arch, kwargs)
+    return torchvision.models.get_model(spec.arch, **kwargs)
 
 
 def _rebuild_for_weights(spec: ModelSpec, state_dict: Mapping[str, Tensor]) -> nn.Module:
@@ -333,6 +462,10 @@ def load_model(
         diff = expected.differences(spec)
         if diff:
             raise ValueError(f"{source} was trained with another model configuration: " + "; ".join(diff))
+    try:
+        check_model_kwargs(spec.arch, spec.kwargs)
+    except (TypeError, ValueError) as exc:
+        raise type(exc)(f"{source} holds a model_spec that cannot be built: {exc}") from exc
     model = _rebuild_for_weights(spec, ckpt["model"])
     load_state(model, ckpt["model"], source=source, arch=spec.arch)
     return model.eval(), spec, ckpt

@@ -18,6 +18,7 @@ from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_infer
 from torchvision.ops import roi_align
 
 from ..geometry import quaternion_to_rotation_matrix, transform_points
+from .validation import check_object_points, check_targets
 
 __all__ = ["loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
 
@@ -273,45 +274,22 @@ class Uni6DRoIHeads(RoIHeads):
         self.register_buffer("object_points", object_points)
 
     # --- targets -----------------------------------------------------------------------------
-    _POSE_TARGETS = {
-        "rotations": "[N, 3, 3] object-to-camera rotations",
-        "translations": "[N, 3] object-to-camera translations in metres",
-        "obj_coords": "[3, H, W] object-frame coordinates of the object seen at each pixel",
-    }
+    def check_targets(
+        self, targets: Optional[List[Dict[str, Tensor]]], image_sizes: Optional[List[Tuple[int, int]]] = None
+    ) -> None:
+        """Check training targets and model points (see :func:`uni6d_tv.models.validation.check_targets`).
 
-    def check_targets(self, targets: Optional[List[Dict[str, Tensor]]]) -> None:
-        super().check_targets(targets)
-        for index, target in enumerate(targets):
-            for key, description in self._POSE_TARGETS.items():
-                if key not in target:
-                    raise ValueError(
-                        f"Every element of targets should have a {key!r} key ({description}) to train Uni6D; "
-                        f"targets[{index}] has {sorted(target)}"
-                    )
-                if not target[key].is_floating_point():
-                    raise TypeError(f"target {key} must be of float type, got {target[key].dtype} in targets[{index}]")
-            num_instances = target["boxes"].shape[0]
-            expected = {"rotations": (num_instances, 3, 3), "translations": (num_instances, 3)}
-            for key, shape in expected.items():
-                if tuple(target[key].shape) != shape:
-                    raise ValueError(
-                        f"targets[{index}][{key!r}] must be {list(shape)} (one per box), got {list(target[key].shape)}"
-                    )
-            rotations = target["rotations"].detach().double()
-            identity = torch.eye(3, dtype=rotations.dtype, device=rotations.device)
-            orthonormal = (rotations @ rotations.transpose(-1, -2) - identity).abs().amax(dim=(-1, -2)) < 1e-2
-            proper = torch.linalg.det(rotations) > 0
-            if not (orthonormal & proper).all():
-                raise ValueError(
-                    f"targets[{index}]['rotations'] must be rotation matrices (R R^T = I, det R = +1); "
-                    f"got {rotations[~(orthonormal & proper)][0].tolist()}"
-                )
-            coords, masks = target["obj_coords"], target["masks"]
-            if coords.ndim != 3 or coords.shape[0] != 3 or coords.shape[-2:] != masks.shape[-2:]:
-                raise ValueError(
-                    f"targets[{index}]['obj_coords'] must be [3, H, W] like the masks' "
-                    f"[H, W]={list(masks.shape[-2:])}, got {list(coords.shape)}"
-                )
+        Args:
+            targets (list[dict[str, Tensor]]): one target per image.
+            image_sizes (list[tuple[int, int]], optional): the images' ``(H, W)``, to check that
+                there is one target per image and that the masks have the image's size.
+
+        Raises:
+            TypeError, ValueError: naming the image index and the field.
+        """
+        check_targets(targets, num_classes=self.symmetric.numel(), image_sizes=image_sizes)
+        if self.object_points is not None:
+            check_object_points(self.object_points, where="roi_heads.object_points")
 
     # --- forward -----------------------------------------------------------------------------
     def forward(

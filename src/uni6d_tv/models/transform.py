@@ -12,7 +12,8 @@ import torch.nn.functional as F
 from torch import Tensor
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
-from ..frame import FRAME_LAYOUT, ChannelConfig, network_input
+from ..frame import ChannelConfig, network_input
+from .validation import check_frame
 
 __all__ = ["Uni6DTransform"]
 
@@ -72,15 +73,7 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         Returns:
             Tensor: ``[channels.num_channels, H, W]``.
         """
-        if image.shape[0] != FRAME_LAYOUT.num_channels:
-            raise ValueError(
-                f"Uni6D expects each image to be an encode_rgbd frame [{FRAME_LAYOUT.num_channels}, H, W] with "
-                f"channels {', '.join(FRAME_LAYOUT.names)} (uni6d_tv.FRAME_LAYOUT); got shape {tuple(image.shape)}. "
-                f"The model derives its input from the frame: {self.channels.describe()}. "
-                "Build each image with uni6d_tv.encode_rgbd(rgb, depth, K)."
-            )
-        if not image.is_floating_point():
-            raise TypeError(f"Expected input frames of floating type (encode_rgbd's float32), got {image.dtype}")
+        check_frame(image, channels=self.channels)
         network = network_input(image, self.channels)
         scaled = network[: self._num_scaled]
         mean = torch.as_tensor(self.image_mean[: self._num_scaled], dtype=network.dtype, device=network.device)

@@ -26,6 +26,7 @@ from ..frame import FRAME_LAYOUT, ChannelConfig
 from .heads import ABCPredictor, RTPredictor
 from .roi_heads import Uni6DRoIHeads
 from .transform import Uni6DTransform
+from .validation import check_images, check_object_points
 
 __all__ = [
     "Uni6D",
@@ -43,9 +44,6 @@ LOSS_WEIGHT_GROUPS = {
     "box": ("loss_classifier", "loss_box_reg"),
     "rpn": ("loss_objectness", "loss_rpn_box_reg"),
 }
-
-# model points beyond this (metres) are almost surely millimetres, as BOP stores them
-_MAX_MODEL_EXTENT_M = 10.0
 
 
 # --- model points --------------------------------------------------------------------------
@@ -74,14 +72,7 @@ def _resample_points(points: Any, num_points: int, class_id: int) -> Tensor:
         raise ValueError(
             f"{where} must be a non-empty [n, 3] array of points (metres), got shape {tuple(points.shape)}"
         )
-    if not torch.isfinite(points).all():
-        raise ValueError(f"{where} contain NaN or inf")
-    extent = points.abs().max().item()
-    if extent > _MAX_MODEL_EXTENT_M:
-        raise ValueError(
-            f"{where} reach {extent:.4g} from the model origin: expected metres (BOP models are millimetres, "
-            "divide them by 1000)"
-        )
+    check_object_points(points, where=where)
     if points.shape[0] > num_points:
         points = points[_farthest_point_indices(points, num_points)]
     elif points.shape[0] < num_points:
@@ -378,6 +369,21 @@ class Uni6D(MaskRCNN):
         self.roi_heads.return_obj_coords = bool(value)
 
     # --- forward -----------------------------------------------------------------------------
+    def check_inputs(self, images: Any, targets: Any = None) -> None:
+        """The entry checks of :meth:`forward`, run before anything reads the data.
+
+        Frames: a non-empty list of finite ``[8, H, W]`` frames of the model's dtype. In
+        training, one target per frame with the fields of the class docstring, checked by
+        :meth:`Uni6DRoIHeads.check_targets <uni6d_tv.models.Uni6DRoIHeads.check_targets>`
+        (finite values, matching counts, rotations, labels ``1..num_classes-1``, metres).
+
+        Raises:
+            TypeError, ValueError: naming the image index, the field and what was expected.
+        """
+        image_sizes = check_images(images, channels=self.channels, dtype=next(self.parameters()).dtype)
+        if self.training:
+            self.roi_heads.check_targets(targets, image_sizes)
+
     def forward(self, images, targets=None):
         """Train (weighted losses) or predict; see the class docstring.
 
@@ -389,6 +395,7 @@ class Uni6D(MaskRCNN):
             dict[str, Tensor] or list[dict[str, Tensor]]: weighted losses in training,
             detections in eval mode.
         """
+        self.check_inputs(images, targets)
         output = super().forward(images, targets)
         if not self.training:
             return output

@@ -12,6 +12,7 @@ the scale (torchvision-style ``min_size=(320, 400, 480, 600, 720), max_size=900`
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, List, Optional, Sequence, Tuple, Union
@@ -48,8 +49,9 @@ class Uni6DPresetTrain:
     Args:
         scales (sequence of int, optional): shorter-side sizes drawn uniformly; ``None`` leaves
             the size to the model.
-        max_size (int): longer-side cap of the multi-scale resize.
-        crop_p (float): probability of the object-preserving crop.
+        max_size (int): longer-side cap of the multi-scale resize, > 0.
+        crop_p (float): probability of the object-preserving crop. Every probability here
+            must lie in [0, 1].
         erase_p (float): probability of random erasing.
         hflip_p (float): probability of a horizontal flip.
         vflip_p (float): probability of a vertical flip.
@@ -76,6 +78,16 @@ class Uni6DPresetTrain:
     ) -> None:
         if background_p is None:
             background_p = 0.5 if backgrounds is not None else 0.0
+        probabilities = dict(
+            crop_p=crop_p, erase_p=erase_p, hflip_p=hflip_p, vflip_p=vflip_p, background_p=background_p
+        )
+        for name, p in probabilities.items():
+            if isinstance(p, bool) or not isinstance(p, numbers.Real):
+                raise TypeError(f"{name} must be a probability in [0, 1], got {type(p).__name__} {p!r}")
+            if not 0.0 <= p <= 1.0:  # also False for NaN
+                raise ValueError(f"{name} must be a probability in [0, 1], got {p}")
+        if isinstance(max_size, bool) or not isinstance(max_size, numbers.Integral) or max_size <= 0:
+            raise ValueError(f"max_size must be a positive int (pixels of the longer side), got {max_size!r}")
         transforms: List[nn.Module] = []
         if background_p > 0:
             transforms.append(RandomBackground(backgrounds, p=background_p))
