@@ -172,7 +172,7 @@ def test_non_finite_frame_is_refused(model, sample):
     frame, target = sample
     broken = frame.clone()
     broken[3, 5, 5] = math.nan
-    with pytest.raises(ValueError, match=r"images\[0\] holds NaN or inf \(first in channel 'depth'\)"):
+    with pytest.raises(ValueError, match=r"images\[0\] channel 'depth' holds values in \[nan, nan\]"):
         model([broken], [target])
 
 

@@ -33,6 +33,13 @@ MAX_TRANSLATION_M = 20.0
 MAX_MODEL_EXTENT_M = 10.0
 # largest entry of |R R^T - I| a rotation target may have
 ROTATION_TOLERANCE = 1e-3
+# [low, high] of each frame channel (FRAME_LAYOUT order): wide bounds that catch garbage and
+# wrong units, not tight ones. RGB is [0, 1] from encode_rgbd but augmentations (random
+# erasing with value="random") may draw normal noise; depth is metres; u, v are pixels of the
+# captured image; x, y metres
+_FRAME_RANGES = torch.tensor(
+    [[-10.0, 10.0]] * 3 + [[0.0, 1e3]] + [[-1e5, 1e5]] * 2 + [[-1e4, 1e4]] * 2, dtype=torch.float64
+)
 
 _TARGET_FIELDS = {
     "boxes": "[N, 4] float (x1, y1, x2, y2) boxes in pixels",
@@ -80,8 +87,10 @@ def check_frame(
 def check_images(images: Any, *, channels: ChannelConfig, dtype: Optional[torch.dtype] = None) -> List[Tuple[int, int]]:
     """Check a batch of frames for training or inference (the images' half of the entry checks).
 
-    Every frame must pass :func:`check_frame` and be finite (``encode_rgbd`` turns NaN/inf
-    depth into missing depth, 0).
+    Every frame must pass :func:`check_frame` and hold finite values in wide per-channel
+    bounds: RGB in [-10, 10] (``encode_rgbd`` gives [0, 1]), depth in [0, 1000] metres (NaN/inf
+    depth is missing, 0, in ``encode_rgbd``), u and v within 1e5 pixels, x and y within 1e4
+    metres.
 
     Args:
         images: a non-empty list or tuple of ``[8, H, W]`` frames.
@@ -100,14 +109,21 @@ def check_images(images: Any, *, channels: ChannelConfig, dtype: Optional[torch.
         )
     if not images:
         raise ValueError("Uni6D expects images to be a non-empty list of encode_rgbd frames [8, H, W], got []")
+    low, high = _FRAME_RANGES.unbind(1)
     sizes = []
     for index, image in enumerate(images):
         check_frame(image, channels=channels, dtype=dtype, name=f"images[{index}]")
-        if not torch.isfinite(image).all():
-            channel = int((~torch.isfinite(image)).flatten(1).any(1).nonzero()[0])
+        # one pass: NaN propagates into the channel minima and maxima
+        minima, maxima = image.detach().flatten(1).aminmax(dim=1)
+        minima, maxima = minima.cpu().double(), maxima.cpu().double()
+        bad = ~((minima >= low) & (maxima <= high))
+        if bad.any():
+            channel = int(bad.nonzero()[0])
             raise ValueError(
-                f"images[{index}] holds NaN or inf (first in channel {FRAME_LAYOUT.names[channel]!r}); "
-                "encode_rgbd frames are finite (missing depth is 0)"
+                f"images[{index}] channel {FRAME_LAYOUT.names[channel]!r} holds values in "
+                f"[{minima[channel].item():.4g}, {maxima[channel].item():.4g}]; an encode_rgbd frame holds finite "
+                f"values in [{low[channel].item():g}, {high[channel].item():g}] there (RGB in [0, 1], depth >= 0 "
+                "metres with 0 for missing, u and v in pixels, x and y in metres)"
             )
         sizes.append((int(image.shape[1]), int(image.shape[2])))
     return sizes
