@@ -18,9 +18,7 @@ from uni6d_tv.geometry import depth_normals, pixel_grid
 from uni6d_tv.tv_tensors import ObjectCoordinates, RGBDFrame
 
 L = FRAME_LAYOUT
-# a VGA camera (fx 572.4, cx 325.3, ...) scaled to the 8x6 test images: encode_rgbd refuses a K
-# whose principal point lies far outside the image
-K_SMALL = [[7.155, 0.0, 4.066], [0.0, 7.17, 3.025], [0.0, 0.0, 1.0]]
+K_VGA = [[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]]
 
 
 def _images(height=6, width=8, seed=0):
@@ -59,15 +57,15 @@ def test_frame_channels_follow_their_formulas(height, width, seed, skew):
 
 def test_encode_accepts_common_layouts():
     rgb, depth = _images()
-    reference = encode_rgbd(rgb, depth, torch.tensor(K_SMALL))
+    reference = encode_rgbd(rgb, depth, torch.tensor(K_VGA))
     for rgb_in, depth_in in [
         (rgb.permute(2, 0, 1), depth[None]),
         (rgb.numpy(), depth.numpy()),
         (rgb.permute(2, 0, 1).float() / 255, depth.double()),
     ]:
-        assert torch.allclose(encode_rgbd(rgb_in, depth_in, K_SMALL), reference)
+        assert torch.allclose(encode_rgbd(rgb_in, depth_in, K_VGA), reference)
     millimetres = (depth * 1000).round().to(torch.int32).numpy().astype(np.uint16)
-    scaled = encode_rgbd(rgb, millimetres, K_SMALL, depth_scale=0.001)
+    scaled = encode_rgbd(rgb, millimetres, K_VGA, depth_scale=0.001)
     assert torch.allclose(scaled[L.depth], depth, atol=6e-4)
 
 
@@ -93,7 +91,7 @@ def test_encode_accepts_common_layouts():
 )
 def test_bad_input_gets_a_clear_error(change, error, message):
     rgb, depth = _images()
-    args = dict(rgb=rgb, depth=depth, K=torch.tensor(K_SMALL))
+    args = dict(rgb=rgb, depth=depth, K=torch.tensor(K_VGA))
     for key, fn in change.items():
         args[key] = fn(args[key])
     with pytest.raises(error, match=message):
@@ -104,7 +102,7 @@ def test_non_finite_depth_is_missing_with_a_warning():
     rgb, depth = _images()
     depth[1, 2], depth[3, 4], depth[0, 0] = math.nan, math.inf, -math.inf
     with pytest.warns(UserWarning, match=r"3 NaN/inf pixels; they are treated as missing"):
-        frame = encode_rgbd(rgb, depth, K_SMALL)
+        frame = encode_rgbd(rgb, depth, K_VGA)
     plain = frame.as_subclass(torch.Tensor)
     assert torch.isfinite(plain).all()
     for r, c in [(1, 2), (3, 4), (0, 0)]:

@@ -415,7 +415,9 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, ma
 
 # the pinhole K encode_rgbd accepts, relative to the image size S = max(H, W)
 _FOCAL_RANGE = (0.01, 100.0)  # fx, fy in [0.01 S, 100 S]: fields of view from ~178 to ~0.6 degrees
-_PRINCIPAL_POINT_MARGIN = 2.0  # cx in [-2 W, 3 W], cy in [-2 H, 3 H]
+# |cx - (W - 1) / 2| <= 10 fx (and so for cy): the image centre's ray at most ~84 degrees off the
+# optical axis. Relative to the focal length, so a crop's K (the principal point far outside it) passes
+_MAX_PRINCIPAL_OFFSET = 10.0
 _MAX_SKEW = 1.0  # |K[0, 1]| <= fx: image axes at least 45 degrees apart
 
 
@@ -428,12 +430,13 @@ def _check_plausible_intrinsics(K: Tensor, height: int, width: int) -> None:
             f"K's focal lengths fx={fx:.4g}, fy={fy:.4g} are implausible for a {width}x{height} image: expected "
             f"pixels in [{low:.4g}, {high:.4g}] ({_FOCAL_RANGE[0]} to {_FOCAL_RANGE[1]} times the longer side)"
         )
-    m = _PRINCIPAL_POINT_MARGIN
-    if not (-m * width <= cx <= (1 + m) * width and -m * height <= cy <= (1 + m) * height):
+    centre_u, centre_v = (width - 1) / 2, (height - 1) / 2
+    m = _MAX_PRINCIPAL_OFFSET
+    if abs(cx - centre_u) > m * fx or abs(cy - centre_v) > m * fy:
         raise ValueError(
             f"K's principal point (cx, cy) = ({cx:.4g}, {cy:.4g}) is implausible for a {width}x{height} image: "
-            f"expected cx in [{-m * width:.4g}, {(1 + m) * width:.4g}] and cy in [{-m * height:.4g}, "
-            f"{(1 + m) * height:.4g}] pixels (the image widened by {m:g} image sizes each side)"
+            f"expected it within {m:g} focal lengths of the image centre ({centre_u:g}, {centre_v:g}), "
+            f"|cx - {centre_u:g}| <= {m * fx:.4g} and |cy - {centre_v:g}| <= {m * fy:.4g} pixels"
         )
     if abs(skew) > _MAX_SKEW * fx:
         raise ValueError(
@@ -466,9 +469,10 @@ def encode_rgbd(
 
     The intrinsics must be a plausible pinhole camera for the image size ``S = max(H, W)``:
     focal lengths ``fx, fy`` in ``[0.01 S, 100 S]`` pixels (fields of view of about 178 down to
-    0.6 degrees), a principal point within the image widened by two image sizes on each side
-    (``cx`` in ``[-2 W, 3 W]``, ``cy`` in ``[-2 H, 3 H]``) and a skew ``|K[0, 1]| <= fx`` (image
-    axes at least 45 degrees apart).
+    0.6 degrees), a principal point within ten focal lengths of the image centre
+    (``|cx - (W - 1) / 2| <= 10 fx`` and ``|cy - (H - 1) / 2| <= 10 fy``: the centre's ray at most
+    84 degrees off the optical axis, which a crop's K also meets) and a skew ``|K[0, 1]| <= fx``
+    (image axes at least 45 degrees apart).
 
     Returns:
         RGBDFrame: ``[8, H, W]`` float32 with the channels of ``FRAME_LAYOUT``.
