@@ -75,7 +75,7 @@ def test_synth_train_eval_predict_end_to_end(synth_data, tmp_path, capsys):
     assert "ADD-S AUC" in printed and "ADD(S) AUC" in printed and "all (pooled)" in printed and "COCO segm" in printed
     rows = list(csv.DictReader((evaluation / "pose_metrics.csv").open()))
     assert {r["name"] for r in rows} >= {"all (pooled)", "mean over classes"}
-    bop_csv = evaluation / "uni6d_synth-train_synt.csv"
+    bop_csv = evaluation / "uni6d_synth-train-synt.csv"  # BOP: METHOD_DATASET-SPLIT-TYPE
     assert bop_csv.read_text().splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
     summary = json.loads((evaluation / "summary.json").read_text())
     assert summary["images"] == 2 and 0.0 <= summary["add_s_auc"] <= 1.0

@@ -7,13 +7,18 @@ listed in ``COMMAND_MODULES``; modules import their heavy dependencies inside ``
 ``uni6d --help`` stays fast.
 
 Errors a user can fix (``ValueError``, ``FileNotFoundError``, ``FileExistsError``,
-``ImportError``) end the command with exit status 2 and a one-line message; anything else is a
-bug and keeps its traceback.
+``ImportError``) end the command with exit status 2 and a one-line message. Faults of the run
+end it with a one-line message too: Ctrl-C (``KeyboardInterrupt``) with status 130, an
+``OSError`` such as a full disk (its errno name and the path) and a diverging loss
+(``FloatingPointError``) with status 1. A command may set ``resume_hint`` (called with the
+parsed arguments and the argument list, returning a sentence or None) to say how to continue
+after such a fault. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
 from typing import Optional, Sequence
@@ -44,16 +49,43 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run ``uni6d`` with ``argv`` (default ``sys.argv[1:]``); return the exit status.
 
     Raises:
-        SystemExit: with status 2 on bad arguments or a user-fixable error (the message goes to
-            stderr), as argparse does.
+        SystemExit: with status 2 on bad arguments or a user-fixable error, 130 on Ctrl-C and 1
+            on an ``OSError`` or a diverging loss (the one-line message goes to stderr).
     """
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
+    prefix = f"uni6d {args.command}"
     try:
         status = args.func(args)
+    except KeyboardInterrupt:
+        parser.exit(130, f"{prefix}: interrupted{_hint(args, argv)}\n")
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as exc:
-        parser.exit(2, f"uni6d {args.command}: error: {exc}\n")
+        parser.exit(2, f"{prefix}: error: {exc}\n")
+    except OSError as exc:
+        parser.exit(1, f"{prefix}: error: {_describe_os_error(exc)}{_hint(args, argv)}\n")
+    except FloatingPointError as exc:
+        parser.exit(1, f"{prefix}: error: {exc}\n")
     return 0 if status is None else int(status)
+
+
+def _describe_os_error(exc: OSError) -> str:
+    """``exc`` on one line: its message, its errno name (e.g. ``ENOSPC``) and the path it concerns."""
+    name = errno.errorcode.get(exc.errno) if exc.errno is not None else None
+    text = exc.strerror or str(exc)
+    if name:
+        text += f" ({name})"
+    if exc.filename is not None:
+        text += f": {exc.filename}"
+    if exc.errno == errno.ENOSPC:
+        text += "; free some disk space"
+    return text
+
+
+def _hint(args: argparse.Namespace, argv: Sequence[str]) -> str:
+    hint = getattr(args, "resume_hint", None)
+    sentence = hint(args, argv) if hint is not None else None
+    return f"; {sentence}" if sentence else ""
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ sample.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
@@ -28,6 +29,8 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 import torch.utils.data
 
+from ..geometry import check_intrinsics
+from .bad_frames import BadFrameSkipper
 from .files import read_image, read_image_size, read_json
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import ObjectModelSet, load_bop_models
@@ -38,6 +41,8 @@ __all__ = ["BOPDataset", "read_bop_test_targets"]
 _MM = 0.001
 _MASK_TYPES = ("mask_visib", "mask")
 _RGB_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif")
+# a rotation read from JSON holds about 6-8 significant digits; a wrong matrix is off by far more
+_ROTATION_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -67,6 +72,26 @@ def _numbers(value: Any, count: int, where: str, key: str) -> np.ndarray:
     if array is None or array.size != count or not np.isfinite(array).all():
         raise ValueError(f"malformed {where}: '{key}' must be {count} finite numbers, got {value!r}")
     return array
+
+
+def _rotation(value: Any, where: str) -> np.ndarray:
+    R = _numbers(value, 9, where, "cam_R_m2c").reshape(3, 3)
+    error = max(float(np.abs(R @ R.T - np.eye(3)).max()), abs(float(np.linalg.det(R)) - 1.0))
+    if error > _ROTATION_TOLERANCE:
+        raise ValueError(
+            f"malformed {where}: 'cam_R_m2c' must be a rotation (orthonormal, determinant +1, within "
+            f"{_ROTATION_TOLERANCE:g}), got {R.tolist()} (R R^T - I or det R - 1 is off by {error:.3g})"
+        )
+    return R
+
+
+def _intrinsics(value: Any, where: str) -> np.ndarray:
+    K = _numbers(value, 9, where, "cam_K").reshape(3, 3)
+    try:
+        check_intrinsics(torch.from_numpy(K))
+    except ValueError as exc:
+        raise ValueError(f"malformed {where}: 'cam_K' (row-major [fx, 0, cx, 0, fy, cy, 0, 0, 1]) is wrong: {exc}") from exc
+    return K
 
 
 def _image_keyed(data: Any, path: Path) -> Dict[int, Any]:
@@ -128,11 +153,20 @@ class BOPDataset(torch.utils.data.Dataset):
         check_units (bool): compare the depth with the poses and the models' size (see
             :func:`~uni6d_tv.datasets.targets.check_depth_units`).
         num_points (int): model points sampled per object when loading ``models_dir``.
+        skip_bad_frames (bool): return ``None`` for a frame that cannot be loaded (a missing or
+            unreadable image, an all-zero depth image, depth that disagrees with the poses),
+            with a warning naming it, instead of raising; :attr:`skipped_frames` lists them.
+            The engine's ``collate_fn`` and training loader leave such frames out. Off by
+            default: a bad frame is an error.
+
+    Images that ``scene_camera.json`` (or ``targets_file``) lists but ``scene_gt.json`` does not
+    annotate are left out with a warning.
 
     Raises:
         FileNotFoundError: a missing folder or file, named.
-        ValueError: a malformed JSON entry, or an object id missing from ``models_info.json``,
-            naming the file.
+        ValueError: a malformed JSON entry (e.g. a ``cam_R_m2c`` that is not a rotation, a
+            ``cam_K`` that is not an intrinsics matrix), or an object id missing from
+            ``models_info.json``, naming the file and the image.
     """
 
     def __init__(
@@ -152,6 +186,7 @@ class BOPDataset(torch.utils.data.Dataset):
         depth_fill: Optional[Callable[[np.ndarray], np.ndarray]] = None,
         check_units: bool = True,
         num_points: int = 1024,
+        skip_bad_frames: bool = False,
     ):
         if mask_type not in _MASK_TYPES:
             raise ValueError(f"mask_type must be one of {_MASK_TYPES}, got {mask_type!r}")
@@ -187,6 +222,15 @@ class BOPDataset(torch.utils.data.Dataset):
         self.images: List[_Image] = self._index(split_dir, wanted_scenes, None if selected is None else set(selected))
         if not self.images:
             raise ValueError(f"no images selected in {split_dir} (scene_ids={scene_ids}, targets_file={targets_file})")
+        if selected is not None:
+            unannotated = sorted(set(selected) - set(self.image_keys))
+            if unannotated:
+                warnings.warn(
+                    f"{len(unannotated)} (scene_id, im_id) pairs of {targets_file} have no scene_gt.json entry in "
+                    f"{split_dir} and are left out: {unannotated[:10]}{' ...' if len(unannotated) > 10 else ''}",
+                    stacklevel=2,
+                )
+        self._skipper = BadFrameSkipper(len(self.images)) if skip_bad_frames else None
         self._coords_renderer = ObjectCoordinateRenderer(self.models.meshes())
 
     def _resolve(self, path: Union[str, Path]) -> Path:
@@ -215,6 +259,15 @@ class BOPDataset(torch.utils.data.Dataset):
         scene_info = {}
         if need_info or info_path.is_file():
             scene_info = _image_keyed(read_json(info_path, "BOP scene_gt_info.json"), info_path)
+        unannotated = sorted(set(scene_camera) - set(scene_gt))
+        if pairs is not None:
+            unannotated = [im_id for im_id in unannotated if (scene_id, im_id) in pairs]
+        if unannotated:
+            warnings.warn(
+                f"{len(unannotated)} images of {camera_path} have no entry in {gt_path} and are left out: "
+                f"{unannotated[:10]}{' ...' if len(unannotated) > 10 else ''}",
+                stacklevel=4,
+            )
         images = []
         for im_id in sorted(scene_gt):
             if pairs is not None and (scene_id, im_id) not in pairs:
@@ -225,7 +278,7 @@ class BOPDataset(torch.utils.data.Dataset):
             where = f"{camera_path} image {im_id}"
             if not isinstance(camera, dict):
                 raise ValueError(f"malformed {where}: expected an object with cam_K and depth_scale")
-            K = _numbers(camera.get("cam_K"), 9, where, "cam_K").reshape(3, 3)
+            K = _intrinsics(camera.get("cam_K"), where)
             depth_scale = float(_numbers(camera.get("depth_scale", 1.0), 1, where, "depth_scale")[0])
             if depth_scale <= 0:
                 raise ValueError(f"malformed {where}: depth_scale must be positive (mm per depth unit), got {depth_scale}")
@@ -257,7 +310,7 @@ class BOPDataset(torch.utils.data.Dataset):
                     f"{where} has obj_id {obj_id}, which is missing from {self.models_info_path} "
                     f"(it has {sorted(self.models)})"
                 )
-            rotation = _numbers(entry.get("cam_R_m2c"), 9, where, "cam_R_m2c").reshape(3, 3)
+            rotation = _rotation(entry.get("cam_R_m2c"), where)
             translation = _numbers(entry.get("cam_t_m2c"), 3, where, "cam_t_m2c") * _MM
             visib_fract = None
             if infos is not None:
@@ -314,11 +367,30 @@ class BOPDataset(torch.utils.data.Dataset):
             if inst.obj_id in self.label_map and (self.min_visib_fract <= 0 or (inst.visib_fract or 0.0) >= self.min_visib_fract)
         ]
 
+    @property
+    def skipped_frames(self) -> List[int]:
+        """Indices of the frames skipped as bad so far (``skip_bad_frames=True``), in any process."""
+        return self._skipper.skipped if self._skipper is not None else []
+
+    def _describe(self, index: int) -> str:
+        image = self.images[index]
+        return f"{index} (scene {image.scene_id} image {image.im_id} of {self.root / self.split})"
+
     def __getitem__(self, index: int):
+        if self._skipper is not None:
+            return self._skipper.load(index, self._load, self._describe)
+        return self._load(index)
+
+    def _load(self, index: int):
         image = self.images[index]
         rgb = read_image(self._rgb_path(image), "BOP colour image", color=True)
         depth_path = image.scene_dir / "depth" / f"{image.im_id:06d}.png"
         depth = read_image(depth_path, "BOP depth image").astype(np.float32) * np.float32(image.depth_scale * _MM)
+        if not (depth > 0).any():
+            raise ValueError(
+                f"BOP depth image {depth_path} (scene {image.scene_id} image {image.im_id}) has no depth: every "
+                "pixel is 0 (expected depth in units of depth_scale mm, 0 only where unmeasured)"
+            )
         if depth.shape != rgb.shape[:2]:
             raise ValueError(f"BOP depth image {depth_path} is {depth.shape} but the colour image is {rgb.shape[:2]}")
         instances = self._kept(image)

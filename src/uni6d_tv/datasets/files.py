@@ -14,7 +14,7 @@ from typing import Any, Tuple
 import cv2
 import numpy as np
 
-__all__ = ["read_json", "read_image", "read_image_size", "require_file"]
+__all__ = ["read_json", "read_image", "read_image_size", "require_file", "path_inside"]
 
 
 def require_file(path: Path, what: str) -> Path:
@@ -23,6 +23,26 @@ def require_file(path: Path, what: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"missing {what}: {path} does not exist")
     return path
+
+
+def path_inside(entry: str, where: str, what: str) -> str:
+    """``entry``, a path read from a file, if it stays below the folder it is relative to.
+
+    Args:
+        entry (str): the path as written (an image-set line, a class name, an OBJ ``mtllib``).
+        where (str): the file (and line) it comes from, for the error.
+        what (str): what the path names ("frame", "material library", ...).
+
+    Raises:
+        ValueError: ``entry`` is absolute or has a ``..`` part, so it could lead outside the
+            dataset folder; the message names ``where``.
+    """
+    if Path(entry).is_absolute() or ".." in Path(entry).parts:
+        raise ValueError(
+            f"malformed {where}: {what} {entry!r} leads outside the dataset folder (expected a relative path "
+            "without '..')"
+        )
+    return entry
 
 
 def read_json(path: Path, what: str = "JSON file") -> Any:
@@ -61,13 +81,21 @@ def read_image(path: Path, what: str, *, color: bool = False) -> np.ndarray:
 
 
 def read_image_size(path: Path, what: str) -> Tuple[int, int]:
-    """``(height, width)`` of an image from its header, without decoding the pixels."""
+    """``(height, width)`` of an image from its header, without decoding the pixels.
+
+    Raises:
+        FileNotFoundError: if the file is missing.
+        ValueError: if it is not an image, or its header claims more pixels than PIL's
+            decompression-bomb limit (``PIL.Image.MAX_IMAGE_PIXELS``), naming the file.
+    """
     from PIL import Image
 
     path = require_file(path, what)
     try:
         with Image.open(path) as image:
             width, height = image.size
+    except Image.DecompressionBombError as exc:  # a header claiming an enormous image
+        raise ValueError(f"refused {what} {path}: {exc}") from exc
     except OSError as exc:
         raise ValueError(f"unreadable {what} {path}: {exc}") from exc
     return int(height), int(width)

@@ -16,6 +16,7 @@ load). Surface sampling is deterministic: the same mesh and seed give the same p
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, Iterable, Iterator, Mapping, Optional, Sequence, Tuple
@@ -334,6 +335,24 @@ def _bop_symmetries(info: Mapping, info_path: Path, obj_id: int):
     return torch.as_tensor(discrete, dtype=torch.float32), continuous
 
 
+def _check_mesh_scale(mesh: trimesh.Trimesh, diameter: float, mesh_path: Path, info_path: Path, obj_id: int) -> None:
+    """Refuse a mesh whose size disagrees with its ``models_info.json`` diameter (another unit).
+
+    A point set's diameter lies between the longest side of its bounding box and the box's
+    diagonal; half the side and twice the diagonal leave room for a diameter measured on
+    other points of the same surface (e.g. ``models_eval``), and none for a mesh in metres
+    or centimetres where millimetres are expected.
+    """
+    extents = np.asarray(mesh.extents, dtype=np.float64)
+    low, high = 0.5 * float(extents.max()), 2.0 * float(np.linalg.norm(extents))
+    if not low <= diameter <= high:
+        raise ValueError(
+            f"object {obj_id}: {mesh_path} spans {extents.max() / _MM:.4g} mm (longest bounding-box side) but "
+            f"{info_path} gives a diameter of {diameter / _MM:.4g} mm: the mesh or the diameter is in another unit "
+            "(BOP meshes and diameters are millimetres)"
+        )
+
+
 def load_bop_models(
     models_dir: Path,
     *,
@@ -381,8 +400,15 @@ def load_bop_models(
             diameter = float(info["diameter"]) * _MM
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed entry for object {obj_id} in {info_path}: needs a numeric 'diameter' (mm)") from exc
+        if not (math.isfinite(diameter) and diameter > 0):
+            raise ValueError(
+                f"malformed entry for object {obj_id} in {info_path}: 'diameter' must be a positive number of mm, "
+                f"got {info['diameter']!r}"
+            )
         discrete, continuous = _bop_symmetries(info, info_path, obj_id)
-        mesh = load_mesh(models_dir / f"obj_{obj_id:06d}.ply", scale=_MM)
+        mesh_path = models_dir / f"obj_{obj_id:06d}.ply"
+        mesh = load_mesh(mesh_path, scale=_MM)
+        _check_mesh_scale(mesh, diameter, mesh_path, info_path, obj_id)
         base = ObjectModel.from_mesh(obj_id, mesh, name=names.get(obj_id), num_points=num_points, diameter=diameter, seed=seed)
         models.append(
             ObjectModel(

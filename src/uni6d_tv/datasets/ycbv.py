@@ -27,7 +27,8 @@ import numpy as np
 import scipy.io
 import torch.utils.data
 
-from .files import read_image, read_image_size, require_file
+from .bad_frames import BadFrameSkipper
+from .files import path_inside, read_image, read_image_size, require_file
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import YCBV_CLASSES, YCBV_SYMMETRIC_IDS, ObjectModelSet, load_ycbv_models
 from .targets import build_sample, check_depth_units
@@ -72,10 +73,17 @@ def _read_meta(path: Path) -> Dict[str, np.ndarray]:
 
 
 def _read_classes(path: Path) -> Tuple[str, ...]:
-    names = tuple(line.strip() for line in require_file(path, "YCB-Video classes.txt").read_text().splitlines() if line.strip())
+    lines = require_file(path, "YCB-Video classes.txt").read_text().splitlines()
+    names = []
+    for number, line in enumerate(lines, start=1):
+        name = line.strip()
+        if name:
+            if len(Path(path_inside(name, f"{path} line {number}", "class name")).parts) != 1:
+                raise ValueError(f"malformed {path} line {number}: class name {name!r} must not contain '/'")
+            names.append(name)
     if not names:
         raise ValueError(f"malformed YCB-Video classes file {path}: no class names")
-    return names
+    return tuple(names)
 
 
 class YCBVideoDataset(torch.utils.data.Dataset):
@@ -104,6 +112,13 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         min_visible_pixels (int): instances with fewer label pixels are dropped.
         check_units (bool): compare the depth with the poses (see
             :func:`~uni6d_tv.datasets.targets.check_depth_units`).
+        skip_bad_frames (bool): return ``None`` for a frame that cannot be loaded, with a
+            warning naming it, instead of raising (see :class:`~uni6d_tv.datasets.BOPDataset`);
+            :attr:`skipped_frames` lists them. Off by default.
+
+    Raises:
+        ValueError: an image-set line or a class name that leads outside the dataset folder
+            (absolute, or with ``..``), naming the file and the line.
     """
 
     def __init__(
@@ -118,6 +133,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         depth_fill: Optional[Callable[[np.ndarray], np.ndarray]] = None,
         min_visible_pixels: int = 1,
         check_units: bool = True,
+        skip_bad_frames: bool = False,
     ):
         self.root = Path(root)
         self.image_set = image_set
@@ -127,6 +143,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         self.check_units = check_units
         self.classes = tuple(classes) if classes is not None else self._find_classes()
         self.frames = self._list_frames()
+        self._skipper = BadFrameSkipper(len(self.frames)) if skip_bad_frames else None
         if isinstance(models, (str, Path)):
             models = load_ycbv_models(Path(models), classes=self.classes, symmetric_ids=symmetric_ids)
         elif models is None and (self.root / "models").is_dir():
@@ -152,7 +169,11 @@ class YCBVideoDataset(torch.utils.data.Dataset):
                 raise FileNotFoundError(f"no YCB-Video frames (*-color.png) in {folder}")
             return [f.with_name(f.name[: -len("-color.png")]) for f in frames]
         listing = require_file(self.root / "image_sets" / f"{self.image_set}.txt", f"YCB-Video image set {self.image_set!r}")
-        entries = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
+        entries = [
+            path_inside(line.strip(), f"{listing} line {number}", "frame")
+            for number, line in enumerate(listing.read_text().splitlines(), start=1)
+            if line.strip()
+        ]
         if not entries:
             raise ValueError(f"YCB-Video image set {listing} lists no frames")
         return [self.root / "data" / entry for entry in entries]
@@ -174,7 +195,17 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         return {i: i for i in range(1, len(self.classes) + 1)}
 
     # --- samples ----------------------------------------------------------------------------
+    @property
+    def skipped_frames(self) -> List[int]:
+        """Indices of the frames skipped as bad so far (``skip_bad_frames=True``), in any process."""
+        return self._skipper.skipped if self._skipper is not None else []
+
     def __getitem__(self, index: int):
+        if self._skipper is not None:
+            return self._skipper.load(index, self._load, lambda i: f"{i} ({self.frames[i]})")
+        return self._load(index)
+
+    def _load(self, index: int):
         meta_path = self._file(index, "-meta.mat")
         depth_path = self._file(index, "-depth.png")
         meta = _read_meta(meta_path)

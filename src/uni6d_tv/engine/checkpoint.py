@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from .._temporary_files import mkstemp_like_open
 from ..frame import ChannelConfig
 
 __all__ = [
@@ -246,18 +247,24 @@ def save_checkpoint(state: Mapping[str, Any], path: PathLike) -> Path:
 
     Returns:
         Path: ``path``.
+
+    Raises:
+        OSError: the write failed (e.g. ``ENOSPC``, a full disk), naming ``path``; the file
+            already at ``path`` is left as it was.
     """
     path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp_name = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(dict(state), f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp_name, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp_name)
+        if isinstance(exc, OSError) and exc.filename is None:  # e.g. a full disk: name the checkpoint
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
         raise
     with contextlib.suppress(OSError):  # make the rename itself durable where the OS allows
         dir_fd = os.open(path.parent, os.O_RDONLY)

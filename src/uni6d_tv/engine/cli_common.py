@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional
 
@@ -15,6 +16,7 @@ __all__ = [
     "DATASET_FORMATS",
     "add_command_parser",
     "positive_int",
+    "finite_float",
     "json_object",
     "add_dataset_arguments",
     "open_dataset",
@@ -61,6 +63,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def finite_float(text: str) -> float:
+    """A finite number (not nan or inf); an argparse type."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
 def json_object(text: str, option: str, *, expected: str = "a JSON object") -> Dict[str, Any]:
     """The JSON object that the value ``text`` of ``option`` holds.
 
@@ -76,16 +89,21 @@ def json_object(text: str, option: str, *, expected: str = "a JSON object") -> D
     return value
 
 
-def add_dataset_arguments(parser: argparse.ArgumentParser, *, split: str, required: bool = True) -> None:
-    """``--data``, ``--split``, ``--dataset-format`` and ``--models-dir``."""
+def add_dataset_arguments(parser: argparse.ArgumentParser, *, split: Optional[str], required: bool = True) -> None:
+    """``--data``, ``--split``, ``--dataset-format``, ``--models-dir`` and ``--skip-bad-frames``.
+
+    ``split=None`` leaves ``--split`` to :func:`choose_split` when it is not given.
+    """
     parser.add_argument("--data", metavar="DIR", required=required,
                         help="dataset root: a BOP folder (with models/ and split folders) or YCB_Video_Dataset")
-    parser.add_argument("--split", default=split,
-                        help=f"BOP split folder, or YCB-Video image set (default {split})")
+    default = f"default {split}" if split is not None else "default: test if the dataset has it, else what it has"
+    parser.add_argument("--split", default=split, help=f"BOP split folder, or YCB-Video image set ({default})")
     parser.add_argument("--dataset-format", choices=DATASET_FORMATS, default="bop",
                         help="bop (default; also what `uni6d synth` writes) or ycbv (YCB-Video's own layout)")
     parser.add_argument("--models-dir", default="models",
                         help="BOP models folder inside --data: models (default) or models_eval")  # fmt: skip
+    parser.add_argument("--skip-bad-frames", action="store_true", default=False,
+                        help="skip (with a warning, and count) frames that cannot be loaded instead of stopping")
 
 
 def open_dataset(
@@ -96,9 +114,12 @@ def open_dataset(
     models_dir: str = "models",
     label_map: Optional[Mapping[int, int]] = None,
     targets_file: Optional[str] = None,
+    skip_bad_frames: bool = False,
     what: str = "dataset",
 ):
     """A ``BOPDataset`` or ``YCBVideoDataset``, refusing a missing folder or an empty split.
+
+    ``skip_bad_frames`` is the datasets' option of that name: bad frames become ``None``.
 
     Raises:
         FileNotFoundError: the folder (or a file the loader needs) is missing.
@@ -110,16 +131,55 @@ def open_dataset(
     if not path.is_dir():
         raise FileNotFoundError(f"{what} folder {path} does not exist")
     if dataset_format == "bop":
-        dataset = BOPDataset(path, split, models_dir=models_dir, label_map=label_map, targets_file=targets_file)
+        dataset = BOPDataset(
+            path, split, models_dir=models_dir, label_map=label_map, targets_file=targets_file,
+            skip_bad_frames=skip_bad_frames,
+        )  # fmt: skip
     elif dataset_format == "ycbv":
         if targets_file is not None:
             raise ValueError("a BOP test-target list (--targets-file) needs --dataset-format bop")
-        dataset = YCBVideoDataset(path, image_set=split)
+        dataset = YCBVideoDataset(path, image_set=split, skip_bad_frames=skip_bad_frames)
     else:
         raise ValueError(f"dataset format must be one of {DATASET_FORMATS}, got {dataset_format!r}")
     if len(dataset) == 0:
         raise ValueError(f"{what} {path} split {split!r} is empty: expected at least one image")
     return dataset
+
+
+# the splits an evaluation prefers, best first, when none is named
+_EVALUATION_SPLITS = ("test", "keyframe", "val")
+
+
+def choose_split(root: str, dataset_format: str, *, command: str) -> str:
+    """The split to evaluate when ``--split`` is not given: ``test`` where the dataset has it.
+
+    Otherwise the first of ``test*``, ``keyframe``, ``val*``, or the only split there is; the
+    choice is printed. Splits are BOP split folders (holding scene folders) or YCB-Video image
+    sets (``image_sets/*.txt``).
+
+    Raises:
+        FileNotFoundError: no dataset folder, or one without any split.
+        ValueError: several splits and none of them preferred: the message lists them.
+    """
+    path = Path(root).expanduser()
+    if not path.is_dir():
+        raise FileNotFoundError(f"dataset folder {path} does not exist")
+    if dataset_format == "ycbv":
+        splits = sorted(p.stem for p in (path / "image_sets").glob("*.txt") if p.stem != "classes")
+    else:
+        splits = sorted(
+            p.name for p in path.iterdir() if p.is_dir() and any(s.is_dir() and s.name.isdigit() for s in p.iterdir())
+        )
+    if not splits:
+        raise FileNotFoundError(f"dataset folder {path} holds no split ({'image_sets/*.txt' if dataset_format == 'ycbv' else 'folders of scene folders'})")
+    if "test" in splits:
+        return "test"
+    preferred = [s for name in _EVALUATION_SPLITS for s in splits if s.startswith(name)]
+    if not preferred and len(splits) > 1:
+        raise ValueError(f"{path} has no test split: choose one of {splits} with --split")
+    chosen = (preferred or splits)[0]
+    print(f"uni6d {command}: {path} has no 'test' split; using --split {chosen} (it has {splits})")
+    return chosen
 
 
 def labels_of(dataset) -> Dict[str, Any]:

@@ -31,9 +31,14 @@ __all__ = [
 ]
 
 
-def collate_fn(batch: Sequence[Tuple[Any, Any]]) -> Tuple[Tuple[Any, ...], ...]:
-    """torchvision's detection collate: ``[(img, tgt), ...]`` to ``((img, ...), (tgt, ...))``."""
-    return tuple(zip(*batch))
+def collate_fn(batch: Sequence[Optional[Tuple[Any, Any]]]) -> Tuple[Tuple[Any, ...], ...]:
+    """torchvision's detection collate: ``[(img, tgt), ...]`` to ``((img, ...), (tgt, ...))``.
+
+    ``None`` samples (frames a dataset with ``skip_bad_frames=True`` skipped) are left out; a
+    batch of skipped frames only is ``((), ())``.
+    """
+    samples = [sample for sample in batch if sample is not None]
+    return tuple(zip(*samples)) if samples else ((), ())
 
 
 @contextlib.contextmanager
@@ -58,6 +63,9 @@ class SeededDataset(Dataset):
     caller's RNG states are restored afterwards, so random augmentations are reproducible
     across resumes and worker counts and leave the training loop's RNG alone.
 
+    A frame the dataset skips as bad (``None``, see ``skip_bad_frames``) is replaced by the
+    next good one, so every batch keeps its size and every epoch its number of steps.
+
     Args:
         dataset (Dataset): a map-style dataset.
         seed (int): the run's seed.
@@ -77,7 +85,11 @@ class SeededDataset(Dataset):
     def __getitem__(self, index: int):
         sample_seed = ((self.seed * 1_000_003 + self.epoch) * 1_000_033 + int(index)) % 2**63
         with _forked_rngs(sample_seed):
-            return self.dataset[index]
+            for offset in range(len(self.dataset)):
+                sample = self.dataset[(int(index) + offset) % len(self.dataset)]
+                if sample is not None:
+                    return sample
+        raise ValueError(f"every one of the {len(self.dataset)} frames of the training dataset is bad")
 
 
 def aspect_ratio_groups(dataset: Dataset, factor: int) -> List[int]:
@@ -205,4 +217,5 @@ def spread_frames(dataset: Dataset, count: int) -> Iterator[Any]:
     """The frames of ``count`` samples spread evenly over ``dataset`` (all of a smaller one),
     e.g. for :meth:`~uni6d_tv.frame.ChannelConfig.from_frames`."""
     indices = sorted({round(i * (len(dataset) - 1) / max(count - 1, 1)) for i in range(count)})
-    return (dataset[i][0] for i in indices)
+    samples = (dataset[i] for i in indices)
+    return (sample[0] for sample in samples if sample is not None)  # None: a frame skipped as bad

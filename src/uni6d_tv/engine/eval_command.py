@@ -5,9 +5,19 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
+import sys
 from pathlib import Path
 
-from .cli_common import add_command_parser, add_dataset_arguments, open_dataset, output_folder, resolve_device
+from .cli_common import (
+    add_command_parser,
+    add_dataset_arguments,
+    choose_split,
+    finite_float,
+    open_dataset,
+    output_folder,
+    resolve_device,
+)
 
 __all__ = ["add_parser", "run"]
 
@@ -19,7 +29,9 @@ examples:
 
 Prints the per-object table (ADD-S AUC, ADD(S) AUC, ADD-S < 2 cm, ADD(S) < 0.1 d) and COCO
 box and mask mAP, and writes into --out: pose_metrics.csv and .md, coco_metrics.json,
-summary.json and the BOP results CSV (METHOD_DATASET-SPLIT.csv, for the BOP toolkit).
+summary.json and the BOP results CSV (METHOD_DATASET-SPLIT.csv, for the BOP toolkit; a split
+with a type such as train_pbr is written train-pbr, as the toolkit reads it; no CSV when
+nothing is detected, since the toolkit rejects one without estimates).
 """
 
 
@@ -32,16 +44,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Evaluate a trained Uni6D checkpoint on a dataset.",
         examples=_EXAMPLES,
     )
-    add_dataset_arguments(parser, split="test")
+    add_dataset_arguments(parser, split=None)
     parser.add_argument("--checkpoint", metavar="CKPT", required=True, help="a checkpoint written by `uni6d train`")
     parser.add_argument("--out", metavar="DIR", required=True, help="folder for the metrics files")
     parser.add_argument("--targets-file", metavar="JSON", help="BOP test-target list selecting the images")
     parser.add_argument("--max-images", type=int, metavar="N", help="evaluate only the first N images")
     parser.add_argument("--batch-size", type=int, default=1)
     parser.add_argument("--workers", type=int, default=0, help="data loader processes (default 0)")
-    parser.add_argument("--score-threshold", type=float, default=0.0, help="ignore detections below this score")
+    parser.add_argument("--score-threshold", type=finite_float, default=0.0, help="ignore detections below this score")
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
-    parser.add_argument("--method", default="uni6d", help="method name of the BOP results file (default uni6d)")
+    parser.add_argument("--method", default="uni6d",
+                        help="method name of the BOP results file: letters, digits and '-' (default uni6d)")
+    parser.add_argument("--bop-dataset", metavar="NAME",
+                        help="dataset name of the BOP results file, e.g. ycbv (default: the --data folder's "
+                             "name without the characters BOP's file names cannot hold)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run)
     return parser
@@ -61,25 +77,38 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate as the parsed arguments say."""
     import torch.utils.data
 
-    from ..metrics import COCO_STAT_NAMES, write_bop_results
+    from ..metrics import COCO_STAT_NAMES, bop_results_filename, write_bop_results
     from .checkpoint import load_model
     from .evaluate import DatasetClasses, evaluate
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
     if args.max_images is not None and args.max_images < 1:
         raise ValueError(f"--max-images must be positive, got {args.max_images}")
+    split = args.split if args.split is not None else choose_split(args.data, args.dataset_format, command="eval")
+    # every output name is checked before any work: they stay inside --out
+    dataset_name = args.bop_dataset or re.sub(r"[^A-Za-z0-9]", "", Path(args.data).resolve().name) or "dataset"
+    bop_name = bop_results_filename(args.method, dataset_name, Path(split).name)
     device = resolve_device(args.device)
     model, spec, checkpoint = load_model(args.checkpoint, arch_prefix="uni6d")
     obj_ids = (checkpoint.get("metadata") or {}).get("obj_ids")
     label_map = {int(obj_id): int(label) for label, obj_id in obj_ids.items()} if obj_ids else None
     dataset = open_dataset(
         args.data,
-        args.split,
+        split,
         dataset_format=args.dataset_format,
         models_dir=args.models_dir,
         label_map=label_map,
         targets_file=args.targets_file,
+        skip_bad_frames=args.skip_bad_frames,
     )
+    if obj_ids:
+        unscored = sorted(set(_annotated_obj_ids(dataset)) - {int(i) for i in obj_ids.values()})
+        if unscored:
+            print(
+                f"uni6d eval: warning: {args.checkpoint} was trained on objects {sorted(map(int, obj_ids.values()))} "
+                f"only; the dataset's objects {unscored} are not scored",
+                file=sys.stderr,
+            )
     classes = DatasetClasses.of(dataset)
     evaluated = dataset
     if args.max_images is not None:
@@ -97,11 +126,9 @@ def run(args: argparse.Namespace) -> int:
     )
 
     out.mkdir(parents=True, exist_ok=True)
-    dataset_name = Path(args.data).resolve().name
-    written = {
-        "pose table (CSV)": result.report.to_csv(out / "pose_metrics.csv"),
-        "BOP results": write_bop_results(out / f"{args.method}_{dataset_name}-{args.split}.csv", result.bop_results),
-    }
+    written = {"pose table (CSV)": result.report.to_csv(out / "pose_metrics.csv")}
+    if result.bop_results:
+        written["BOP results"] = write_bop_results(out / bop_name, result.bop_results)
     (out / "pose_metrics.md").write_text(result.report.to_markdown())
     written["pose table (Markdown)"] = out / "pose_metrics.md"
     (out / "coco_metrics.json").write_text(json.dumps(_json_ready(result.coco), indent=2) + "\n")
@@ -110,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
         "checkpoint": str(args.checkpoint),
         "arch": spec.arch,
         "data": str(args.data),
-        "split": args.split,
+        "split": split,
         "images": len(evaluated),
         "seconds_per_image": result.seconds_per_image,
         **result.summary(),
@@ -123,6 +150,19 @@ def run(args: argparse.Namespace) -> int:
     for iou_type, stats in result.coco.items():
         print(f"COCO {iou_type:<4} " + "  ".join(f"{k} {100 * stats[k]:.1f}" for k in COCO_STAT_NAMES[:3]))
     print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}")
+    skipped = getattr(dataset, "skipped_frames", [])
+    if skipped:
+        print(f"skipped {len(skipped)} bad frames (--skip-bad-frames; named in the warnings above): not scored")
+    if not result.bop_results:
+        print(f"no detections: {out / bop_name} not written (the BOP toolkit rejects a results file without estimates)")
     for what, path in written.items():
         print(f"  {what + ':':<24}{path}")
     return 0
+
+
+def _annotated_obj_ids(dataset) -> list:
+    """The object ids a dataset annotates (a BOP split's ground truth; else its models)."""
+    images = getattr(dataset, "images", None)
+    if images is not None:
+        return sorted({inst.obj_id for image in images for inst in image.instances})
+    return sorted(getattr(dataset, "models", None) or [])

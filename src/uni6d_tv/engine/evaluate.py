@@ -154,6 +154,8 @@ def evaluate(
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=collate_fn)
     seconds, images_done = 0.0, 0
     for frames, targets in tqdm(loader, desc="eval", disable=not progress, dynamic_ncols=True):
+        if not frames:  # every frame of the batch was skipped as bad
+            continue
         frames = [f.to(device) for f in frames]
         started = time.perf_counter()
         outputs = model(frames)

@@ -11,7 +11,6 @@ import csv
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from .._temporary_files import mkstemp_like_open
 from ..frame import encode_rgbd
 from ..geometry import check_intrinsics, rotation_matrix_to_quaternion
 from ..tv_tensors import RGBDFrame
@@ -121,7 +121,8 @@ def read_rgbd(
 
     Raises:
         FileNotFoundError: a missing image.
-        ValueError: an unreadable image, sizes that differ, or depth in an implausible unit.
+        ValueError: an unreadable image, a depth image with colour channels, sizes that differ,
+            or depth in an implausible unit.
     """
     import cv2
 
@@ -130,11 +131,16 @@ def read_rgbd(
         if not path.is_file():
             raise FileNotFoundError(f"{what} {path} does not exist")
     bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
-    depth = cv2.imread(str(depth_path), cv2.IMREAD_ANYDEPTH)
+    depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
     if bgr is None:
         raise ValueError(f"cannot read the colour image {rgb_path}")
     if depth is None:
         raise ValueError(f"cannot read the depth image {depth_path}")
+    if depth.ndim != 2:
+        raise ValueError(
+            f"depth image {depth_path} has {depth.shape[2]} channels: expected a single-channel depth image "
+            "(e.g. a 16-bit PNG), not a colour image"
+        )
     if depth.dtype not in (np.float32, np.float64) and depth_scale is None:
         raise ValueError(
             f"depth image {depth_path} has integer pixels ({depth.dtype}): pass the depth scale in metres per "
@@ -199,7 +205,7 @@ def detection_records(
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w", newline="") as f:
             f.write(text)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .cli_common import DATASET_FORMATS, add_command_parser, output_folder, resolve_device
+from .cli_common import DATASET_FORMATS, add_command_parser, finite_float, output_folder, resolve_device
 
 __all__ = ["add_parser", "run"]
 
@@ -43,12 +43,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="metres per depth unit of integer depth images (0.001 for mm)")
     data = parser.add_argument_group("or a dataset")
     data.add_argument("--data", metavar="DIR", help="a BOP (or YCB-Video) dataset root")
-    data.add_argument("--split", default="test", help="split / image set (default test)")
+    data.add_argument("--split", help="split / image set (default: test if the dataset has it, else what it has)")
     data.add_argument("--dataset-format", choices=DATASET_FORMATS, default="bop")
     data.add_argument("--models-dir", default="models", help="BOP models folder (default models)")
     data.add_argument("--max-images", type=int, metavar="N", help="only the first N images")
     parser.add_argument("--format", choices=("json", "csv"), default="json", help="predictions file format")
-    parser.add_argument("--score-threshold", type=float, default=0.5, help="keep detections scoring at least this")
+    parser.add_argument("--score-threshold", type=finite_float, default=0.5,
+                        help="keep detections scoring at least this")
     parser.add_argument("--overlay", choices=("box", "points", "none"), default="box",
                         help="draw each pose as its 3D box (default), its projected model points, or no overlays")
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
@@ -61,13 +62,14 @@ def _inputs(args: argparse.Namespace):
     """``(name, frame, K or None)`` triples, checked before anything runs."""
     from pathlib import Path
 
-    from .cli_common import open_dataset
+    from .cli_common import choose_split, open_dataset
     from .predict import parse_intrinsics, read_rgbd
 
     if (args.rgb is None) == (args.data is None):
         raise ValueError("give either --rgb/--depth/--K images or --data, not both and not neither")
     if args.data is not None:
-        dataset = open_dataset(args.data, args.split, dataset_format=args.dataset_format, models_dir=args.models_dir)
+        split = args.split if args.split is not None else choose_split(args.data, args.dataset_format, command="predict")
+        dataset = open_dataset(args.data, split, dataset_format=args.dataset_format, models_dir=args.models_dir)
         count = len(dataset) if args.max_images is None else min(args.max_images, len(dataset))
         keys = getattr(dataset, "image_keys", None)
         names = [f"{keys[n][0]:06d}_{keys[n][1]:06d}" if keys else f"{n:06d}" for n in range(count)]
@@ -83,10 +85,30 @@ def _inputs(args: argparse.Namespace):
                 raise FileNotFoundError(f"image {path} does not exist")
     # read (and so check) every image before anything is written
     frames = [
-        (Path(rgb).stem, read_rgbd(rgb, depth, K, depth_scale=args.depth_scale), K)
-        for rgb, depth in zip(args.rgb, args.depth)
+        (name, read_rgbd(rgb, depth, K, depth_scale=args.depth_scale), K)
+        for name, rgb, depth in zip(_image_names(args.rgb), args.rgb, args.depth)
     ]
     return frames, len(frames)
+
+
+def _image_names(paths) -> list:
+    """A distinct record and overlay name per image: its file stem, or, where stems repeat, its
+    path below the images' common folder (``a/x.png``, ``b/x.png`` -> ``a_x``, ``b_x``)."""
+    import os
+    from pathlib import Path
+
+    stems = [Path(p).stem for p in paths]
+    if len(set(stems)) == len(stems):
+        return stems
+    resolved = [Path(p).resolve() for p in paths]
+    repeated = sorted({str(p) for p in resolved if resolved.count(p) > 1})
+    if repeated:
+        raise ValueError(f"--rgb lists {repeated} more than once")
+    common = Path(os.path.commonpath(resolved))
+    names = ["_".join(p.relative_to(common).with_suffix("").parts) for p in resolved]
+    if len(set(names)) != len(names):
+        raise ValueError(f"--rgb images {list(paths)} have no distinct names for their records and overlays")
+    return names
 
 
 def run(args: argparse.Namespace) -> int:

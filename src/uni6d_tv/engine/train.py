@@ -12,6 +12,7 @@ writes checkpoints and logs.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -39,6 +40,7 @@ from .checkpoint import (
 )
 from .config import TrainConfig
 from .data import SeededDataset, aspect_ratio_groups, build_train_loader
+from .run_lock import run_lock
 from .schedule import build_lr_scheduler, rt_weight_at
 
 __all__ = ["DistributedContext", "FitResult", "train_one_epoch", "fit", "CHECKPOINT_NAME", "LOG_NAME"]
@@ -195,7 +197,7 @@ def train_one_epoch(
                 raise FloatingPointError(
                     f"training loss is {logged['loss']} at iteration {iteration} ({description}): "
                     f"{ {k: v for k, v in logged.items() if k != 'loss'} }. Lower the learning rate or "
-                    "check the targets; the last checkpoint was written before this iteration."
+                    "check the targets"
                 )
             optimizer.zero_grad(set_to_none=True)
             if use_amp:
@@ -332,6 +334,10 @@ def fit(
         ValueError: an empty dataset, a resume checkpoint of another recipe or architecture.
         FileNotFoundError: ``resume`` without a checkpoint to resume from.
         PermissionError, NotADirectoryError: an output folder that cannot be written.
+        FileExistsError: another run is writing into ``out_dir`` (its lock file,
+            ``out_dir/train.lock``, names the process; see :func:`~uni6d_tv.engine.run_lock.run_lock`).
+        FloatingPointError: a non-finite loss; the message says which checkpoint, if any, holds
+            the last good state.
     """
     config = config if config is not None else TrainConfig()
     if not isinstance(config, TrainConfig):
@@ -347,9 +353,10 @@ def fit(
     device = _resolve_device(config)
     ctx = DistributedContext.from_env(device.type)
     try:
-        return _fit(
-            model, train_dataset, config, out_dir, val_dataset, evaluator, model_spec, metadata, ckpt, device, ctx
-        )
+        with run_lock(out_dir) if ctx.is_main else contextlib.nullcontext():
+            return _fit(
+                model, train_dataset, config, out_dir, val_dataset, evaluator, model_spec, metadata, ckpt, device, ctx
+            )
     finally:
         ctx.close()
 
@@ -441,7 +448,11 @@ def _fit(
         set_rng_state(ckpt["rng"])
         epoch_sums = dict(ckpt.get("epoch_loss_sums", {}))
 
+    saved_step = ckpt["global_step"] if ckpt is not None else None
+
     def write_checkpoint(epoch: int, iteration: int) -> None:
+        nonlocal saved_step
+        saved_step = global_step
         if iteration == iters_per_epoch:
             epoch, iteration = epoch + 1, 0
         if ctx.is_main:
@@ -495,20 +506,28 @@ def _fit(
                 write_checkpoint(epoch, iteration)
             return stop
 
-        means = train_one_epoch(
-            model,
-            optimizer,
-            loader_for(epoch, skip),
-            device,
-            lr_scheduler=lr_scheduler,
-            scaler=scaler,
-            grad_clip_norm=config.grad_clip_norm,
-            start_iter=skip,
-            iteration_hook=after_iteration,
-            progress=config.progress and ctx.is_main,
-            description=f"epoch {epoch + 1}/{config.epochs}",
-            distributed=ctx,
-        )
+        try:
+            means = train_one_epoch(
+                model,
+                optimizer,
+                loader_for(epoch, skip),
+                device,
+                lr_scheduler=lr_scheduler,
+                scaler=scaler,
+                grad_clip_norm=config.grad_clip_norm,
+                start_iter=skip,
+                iteration_hook=after_iteration,
+                progress=config.progress and ctx.is_main,
+                description=f"epoch {epoch + 1}/{config.epochs}",
+                distributed=ctx,
+            )
+        except FloatingPointError as exc:
+            state = (
+                f"{ckpt_path} holds the state after step {saved_step}"
+                if saved_step is not None
+                else "no checkpoint was written in this run"
+            )
+            raise FloatingPointError(f"{exc}; {state}") from None
         if skip + means["iterations"] < iters_per_epoch:
             stopped_early = True
             break

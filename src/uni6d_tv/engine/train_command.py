@@ -9,7 +9,7 @@ from typing import Any, Dict
 
 from .cli_common import add_command_parser, add_dataset_arguments, json_object, labels_of, open_dataset, output_folder
 
-__all__ = ["add_parser", "run"]
+__all__ = ["add_parser", "run", "resume_hint"]
 
 _EXAMPLES = """\
 examples:
@@ -111,7 +111,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                              help="log every N iterations (default 1)")
     run_control.add_argument("--max-iters", type=int, metavar="N", help="stop (resumably) after N iterations in total")
     run_control.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, resume_hint=resume_hint)
     return parser
 
 
@@ -212,12 +212,16 @@ def run(args: argparse.Namespace) -> int:
         base = {}
     config = _config_from_args(args, base)
 
-    dataset = open_dataset(args.data, args.split, dataset_format=args.dataset_format, models_dir=args.models_dir)
+    dataset = open_dataset(
+        args.data, args.split, dataset_format=args.dataset_format, models_dir=args.models_dir,
+        skip_bad_frames=args.skip_bad_frames,
+    )  # fmt: skip
     val_dataset = None
     if args.val_split is not None:
         val_dataset = open_dataset(
             args.data, args.val_split, dataset_format=args.dataset_format, models_dir=args.models_dir,
             label_map=dataset.label_map if args.dataset_format == "bop" else None, what="validation dataset",
+            skip_bad_frames=args.skip_bad_frames,
         )  # fmt: skip
         if config.eval_every_epochs == 0:
             config = TrainConfig.from_dict({**config.to_dict(), "eval_every_epochs": 1})
@@ -253,4 +257,22 @@ def run(args: argparse.Namespace) -> int:
     print(f"uni6d train: {state} after {result.epochs_done}/{config.epochs} epochs, {result.global_step} steps")
     print(f"  checkpoint: {result.checkpoint}")
     print(f"  log:        {out / LOG_NAME}")
+    for what, data in (("training", dataset), ("validation", val_dataset)):
+        skipped = getattr(data, "skipped_frames", [])
+        if skipped:
+            print(f"  skipped {len(skipped)} bad {what} frames (--skip-bad-frames; named in the warnings above)")
     return 0
+
+
+def resume_hint(args: argparse.Namespace, argv) -> str:
+    """How to continue a run that Ctrl-C or an ``OSError`` (e.g. a full disk) stopped."""
+    import shlex
+    from pathlib import Path
+
+    from .train import CHECKPOINT_NAME
+
+    checkpoint = Path(args.out).expanduser() / CHECKPOINT_NAME
+    if not checkpoint.is_file():
+        return f"no checkpoint was written yet ({checkpoint}): run the command again to start afresh"
+    command = shlex.join(["uni6d", *argv, *([] if args.resume else ["--resume"])])
+    return f"{checkpoint} holds the last completed state; continue with: {command}"

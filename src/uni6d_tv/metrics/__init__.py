@@ -13,7 +13,14 @@ Convention: metres; ``x_cam = R x_obj + t`` (see :mod:`uni6d_tv.geometry`).
 """
 
 from .auc import accuracy_below, vocap_auc
-from .bop_results import BOP_RESULTS_HEADER, BopResult, bop_results_from_prediction, read_bop_results, write_bop_results
+from .bop_results import (
+    BOP_RESULTS_HEADER,
+    BopResult,
+    bop_results_filename,
+    bop_results_from_prediction,
+    read_bop_results,
+    write_bop_results,
+)
 from .coco import COCO_STAT_NAMES, CocoEvaluator
 from .evaluator import PoseEvaluator, match_instances
 from .pose_errors import (
@@ -41,6 +48,7 @@ __all__ = [
     "COCO_STAT_NAMES",
     "BopResult",
     "BOP_RESULTS_HEADER",
+    "bop_results_filename",
     "bop_results_from_prediction",
     "write_bop_results",
     "read_bop_results",

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
-import tempfile
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Iterable, List, Mapping, Optional, Tuple, Union
@@ -22,9 +22,57 @@ from typing import Dict, Iterable, List, Mapping, Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-__all__ = ["BOP_RESULTS_HEADER", "BopResult", "bop_results_from_prediction", "write_bop_results", "read_bop_results"]
+from .._temporary_files import mkstemp_like_open
+
+__all__ = [
+    "BOP_RESULTS_HEADER",
+    "BopResult",
+    "bop_results_filename",
+    "bop_results_from_prediction",
+    "write_bop_results",
+    "read_bop_results",
+]
 
 BOP_RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+
+# the BOP toolkit splits a results name at the first "_" (method | dataset-split) and then at
+# "-" (dataset | split | split type), and the file name at the first "."
+_METHOD = re.compile(r"[A-Za-z0-9][A-Za-z0-9-]*")
+_DATASET = re.compile(r"[A-Za-z0-9]+")
+_SPLIT = re.compile(r"[A-Za-z0-9]+(_[A-Za-z0-9]+)?")
+
+
+def bop_results_filename(method: str, dataset: str, split: str) -> str:
+    """The results file name BOP's toolkit parses: ``METHOD_DATASET-SPLIT[-TYPE].csv``.
+
+    The toolkit reads the method up to the first ``_``, then the dataset, split and split
+    type separated by ``-``. A split folder with a type suffix (``test_primesense``,
+    ``train_pbr``, ``train_synt``) is therefore written ``test-primesense``, ``train-pbr``,
+    ``train-synt``.
+
+    Args:
+        method (str): letters, digits and ``-`` (e.g. ``"uni6d"``, ``"uni6d-r18"``).
+        dataset (str): letters and digits (e.g. ``"ycbv"``, ``"lmo"``).
+        split (str): letters and digits, with at most one ``_`` before a split type.
+
+    Returns:
+        str: e.g. ``"uni6d_ycbv-test.csv"``, ``"uni6d_lmo-train-pbr.csv"``.
+
+    Raises:
+        ValueError: a part the toolkit would misread (an ``_`` in the method or dataset, a
+            ``-`` in the dataset, a ``.``, a path separator, ...), naming it and the rule.
+    """
+    for what, value, rule, allowed in (
+        ("method", method, _METHOD, "letters, digits and '-' (no '_')"),
+        ("dataset", dataset, _DATASET, "letters and digits only"),
+        ("split", split, _SPLIT, "letters and digits, with at most one '_' before a split type, e.g. test, train_pbr"),
+    ):
+        if not isinstance(value, str) or rule.fullmatch(value) is None:
+            raise ValueError(
+                f"BOP results {what} {value!r} breaks BOP's file name rule METHOD_DATASET-SPLIT.csv: the {what} "
+                f"must be {allowed}"
+            )
+    return f"{method}_{dataset}-{split.replace('_', '-')}.csv"
 
 
 @dataclass(frozen=True)
@@ -125,7 +173,8 @@ def write_bop_results(path: Union[str, os.PathLike], results: Iterable[BopResult
     """Write estimates as a BOP results CSV, atomically (a temporary file renamed into place).
 
     The BOP toolkit wants the file named ``METHOD_DATASET-SPLIT.csv`` (e.g.
-    ``uni6d_ycbv-test.csv``); the name is left to the caller.
+    ``uni6d_ycbv-test.csv``): :func:`bop_results_filename` makes that name. It also rejects a
+    file without estimates, which this writes when ``results`` is empty: check first.
 
     Raises:
         TypeError: if an entry is not a :class:`BopResult`.
@@ -151,7 +200,7 @@ def write_bop_results(path: Union[str, os.PathLike], results: Iterable[BopResult
         )
     if not path.parent.is_dir():
         raise FileNotFoundError(f"cannot write BOP results {path}: folder {path.parent} does not exist")
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    descriptor, temporary = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(descriptor, "w") as handle:
             handle.write("\n".join(lines) + "\n")

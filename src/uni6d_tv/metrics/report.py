@@ -11,10 +11,11 @@ import csv
 import io
 import math
 import os
-import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
+
+from .._temporary_files import mkstemp_like_open
 
 __all__ = ["PoseMetrics", "PoseReport"]
 
@@ -101,7 +102,7 @@ class PoseReport:
         writer = csv.DictWriter(buffer, fieldnames=[f.name for f in fields(PoseMetrics)], lineterminator="\n")
         writer.writeheader()
         writer.writerows(self.as_dicts())
-        descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        descriptor, temporary = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         try:
             with os.fdopen(descriptor, "w", newline="") as handle:
                 handle.write(buffer.getvalue())

@@ -463,7 +463,14 @@ def _cached_state_dict(weights: WeightsEnum) -> Dict[str, Tensor]:
             "Nothing is downloaded: fetch it on a machine with network access (torchvision saves it there on first "
             "use) and copy it to that path, or pass weights_backbone=None to train the backbone from scratch."
         )
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - unpickling raises many types; re-raised naming the file
+        raise ValueError(
+            f"the cached {weights} file {path} is unreadable ({type(exc).__name__}: {exc}). It is damaged or "
+            f"truncated: delete it and copy torchvision's file ({weights.url}) there again, or pass "
+            "weights_backbone=None."
+        ) from exc
 
 
 def _resolve_backbone_weights(weights_backbone: Any, weights_enum: type) -> Optional[WeightsEnum]:

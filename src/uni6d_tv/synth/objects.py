@@ -25,6 +25,7 @@ import trimesh
 from PIL import Image
 from scipy.spatial.distance import pdist
 
+from ..datasets.files import path_inside
 from .shading import Appearance
 
 __all__ = [
@@ -226,8 +227,26 @@ def _read_texture(image_path: Path, texture_size: int) -> Optional[np.ndarray]:
     return None if texture is None else _fit_texture(texture[..., ::-1], texture_size)
 
 
+def _check_obj_paths(path: Path) -> None:
+    """Refuse an OBJ whose ``mtllib`` files, or their ``map_*`` textures, lie outside its folder.
+
+    Raises:
+        ValueError: an absolute path or one with ``..``, naming the file and line.
+    """
+    for number, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
+        if re.match(r"\s*mtllib\s", line):
+            for name in line.split()[1:]:
+                library = path.parent / path_inside(name, f"{path} line {number}", "material library")
+                if library.is_file():
+                    for map_number, map_line in enumerate(library.read_text(errors="replace").splitlines(), start=1):
+                        if re.match(r"\s*(map_\w+|bump|disp|decal|refl)\s", map_line, flags=re.IGNORECASE):
+                            path_inside(map_line.split()[-1], f"{library} line {map_number}", "texture map")
+
+
 def _load_mesh(path: Path, texture_size: int) -> Tuple[trimesh.Trimesh, Optional[np.ndarray]]:
     """A mesh file's mesh and its texture (``[h, w, 3]`` uint8 RGB, at most ``texture_size`` a side) if any."""
+    if path.suffix.lower() == ".obj":
+        _check_obj_paths(path)
     try:
         texture_file = _obj_texture_file(path) if path.suffix.lower() == ".obj" else None
         texture = _read_texture(texture_file, texture_size) if texture_file is not None else None
