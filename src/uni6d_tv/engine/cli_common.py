@@ -171,7 +171,8 @@ def choose_split(root: str, dataset_format: str, *, command: str) -> str:
             p.name for p in path.iterdir() if p.is_dir() and any(s.is_dir() and s.name.isdigit() for s in p.iterdir())
         )
     if not splits:
-        raise FileNotFoundError(f"dataset folder {path} holds no split ({'image_sets/*.txt' if dataset_format == 'ycbv' else 'folders of scene folders'})")
+        expected = "image_sets/*.txt" if dataset_format == "ycbv" else "folders of scene folders"
+        raise FileNotFoundError(f"dataset folder {path} holds no split (expected {expected})")
     if "test" in splits:
         return "test"
     preferred = [s for name in _EVALUATION_SPLITS for s in splits if s.startswith(name)]

@@ -259,8 +259,11 @@ class _JsonLog:
 
     def write(self, record: Mapping[str, Any]) -> None:
         if self.enabled:
-            with self.path.open("a") as f:
-                f.write(json.dumps(record) + "\n")
+            try:
+                with self.path.open("a") as f:
+                    f.write(json.dumps(record) + "\n")
+            except OSError as exc:  # e.g. a full disk: name the log
+                raise OSError(exc.errno, exc.strerror or str(exc), str(self.path)) from exc
 
     def drop_after(self, step: int) -> None:
         """Forget records past ``step``: a resumed run redoes those iterations and logs them again."""
