@@ -23,7 +23,7 @@ __all__ = ["add_parser", "run"]
 
 _EXAMPLES = """\
 examples:
-  uni6d eval --data data/synth --split test --checkpoint runs/r18/last.pt --out runs/r18/eval
+  uni6d eval --data data/synth --split test_synt --checkpoint runs/r18/last.pt --out runs/r18/eval
   uni6d eval --data bop/ycbv --split test --targets-file test_targets_bop19.json \\
       --checkpoint runs/ycbv/last.pt --out runs/ycbv/eval
 
