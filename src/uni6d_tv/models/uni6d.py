@@ -151,8 +151,11 @@ class Uni6D(MaskRCNN):
         - rotations (``FloatTensor[N, 3, 3]``): ``R`` of each instance's pose,
         - translations (``FloatTensor[N, 3]``): ``t`` in metres,
         - obj_coords (``FloatTensor[3, H, W]``): for each pixel, the model-frame point
-          ``x_obj`` of the object seen there (any value elsewhere: each instance's mask
-          selects its pixels).
+          ``x_obj`` of the object seen there (any finite value elsewhere: each instance's
+          mask selects its pixels).
+
+    :meth:`check_inputs` refuses frames and targets that break these formats (see
+    :mod:`uni6d_tv.models.validation`).
 
     *Convention:* ``x_cam = R x_obj + t`` in the OpenCV camera frame (metres). The model
     returns the weighted losses (``loss_classifier``, ``loss_box_reg``, ``loss_mask``,
