@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from hypothesis import event, HealthCheck, given, settings, strategies as st
+from hypothesis import event, given, settings, strategies as st
 
 from conftest import FEW_PROPOSALS, make_scene
 from uni6d_tv.frame import ChannelConfig, encode_rgbd
@@ -41,7 +41,8 @@ def rgbd_inputs(draw):
     else:
         rgb = np.full((3, height, width), draw(st.floats(0, 1)), dtype=np.float32)
         if draw(st.booleans()):
-            rgb[draw(st.integers(0, 2)), 0, 0] = draw(special_floats)
+            with np.errstate(over="ignore"):  # 1e300 becomes inf in float32: still a bad input
+                rgb[draw(st.integers(0, 2)), 0, 0] = draw(special_floats)
     depth = np.full((height, width), draw(st.sampled_from([0.8, 800.0, 8e5])), dtype=np.float64)
     if draw(st.booleans()):
         depth[draw(st.integers(0, height - 1)), draw(st.integers(0, width - 1))] = draw(special_floats)
@@ -176,7 +177,7 @@ corruption = st.tuples(
 batch_change = st.sampled_from(["none", "none", "none", "two_targets", "no_targets", "targets_none", "two_images"])
 
 
-@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=100, deadline=None)
 @given(st.lists(corruption, max_size=3), batch_change)
 def test_training_forward_fuzz(model_and_sample, corruptions, batch):
     model, frame, target = model_and_sample

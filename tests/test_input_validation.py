@@ -329,3 +329,10 @@ def test_channel_spec_must_be_a_string():
 def test_train_preset_refuses_bad_probabilities_and_sizes(kwargs, error, match):
     with pytest.raises(error, match=match):
         Uni6DPresetTrain(**kwargs)
+
+
+def test_model_spec_with_a_bad_channel_config_names_the_checkpoint():
+    spec = ModelSpec("uni6d_resnet18_fpn", {"num_classes": 3, "channels": ChannelConfig()}).to_dict()
+    spec["kwargs"]["channels"]["value"]["depth_std"] = -1.0
+    with pytest.raises(ValueError, match="checkpoint holds a model_spec that cannot be read: .*depth_std"):
+        load_model({"model_spec": spec, "model": {}})

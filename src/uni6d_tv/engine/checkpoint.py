@@ -453,7 +453,10 @@ def load_model(
             f"{source} records no model spec (fit ran without model_spec): build the model yourself and "
             "load_state_dict(checkpoint['model'])"
         )
-    spec = ModelSpec.from_dict(ckpt["model_spec"])
+    try:
+        spec = ModelSpec.from_dict(ckpt["model_spec"])
+    except (KeyError, TypeError, ValueError) as exc:  # e.g. a channel config out of its ranges
+        raise ValueError(f"{source} holds a model_spec that cannot be read: {exc}") from exc
     if arch_prefix is not None and not spec.arch.startswith(arch_prefix):
         raise ValueError(
             f"{source} holds a {spec.arch!r} model; this command needs a {arch_prefix}* architecture"
