@@ -276,7 +276,7 @@ def test_units_check_can_be_turned_off(broken):
     camera_path = broken / "train" / "000003" / "scene_camera.json"
     # x0.1, not x0.001: encode_rgbd itself refuses a median depth below 1 cm
     _edit_json(camera_path, lambda d: d["0"].update(depth_scale=d["0"]["depth_scale"] * 0.1))
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="disagrees with the ground-truth poses"):
         BOPDataset(broken, "train")[0]
     frame, _ = BOPDataset(broken, "train", check_units=False)[0]
     assert 0 < frame[3].max() < 0.2  # unchecked, the wrong scale goes through
