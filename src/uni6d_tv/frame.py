@@ -124,15 +124,14 @@ class ChannelConfig:
             )
         object.__setattr__(self, "pe_dim", int(pe_dim))
         object.__setattr__(self, "reference_size", _reference_size(self.reference_size))
-        for name, positive in (("depth_mean", False), ("depth_std", True), ("xy_std", True)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                raise TypeError(f"ChannelConfig.{name} must be a number (metres), got {type(value).__name__} {value!r}")
-            value = float(value)
-            if not math.isfinite(value) or (positive and value <= 0):
-                expected = "a finite positive number" if positive else "a finite number"
-                raise ValueError(f"ChannelConfig.{name} must be {expected} (metres), got {value}")
-            object.__setattr__(self, name, value)
+        for name in ("depth_std", "xy_std"):
+            object.__setattr__(self, name, _positive_number(getattr(self, name), f"ChannelConfig.{name}", "metres"))
+        mean = self.depth_mean
+        if isinstance(mean, bool) or not isinstance(mean, numbers.Real):
+            raise TypeError(f"ChannelConfig.depth_mean must be a number (metres), got {type(mean).__name__} {mean!r}")
+        if not math.isfinite(mean):
+            raise ValueError(f"ChannelConfig.depth_mean must be a finite number (metres), got {mean}")
+        object.__setattr__(self, "depth_mean", float(mean))
 
     # --- construction from short specs, as the ablations name them ---------------------------
     _SPEC_PARTS = ("uv", "xy", "pe", "nrm")
