@@ -155,7 +155,8 @@ def _summary(value: Any) -> str:
 
 # Sane ranges of the builder kwargs that size the network or steer detection, checked before
 # anything is allocated: a checkpoint's spec is data, and representation_size=10**9 would ask
-# for terabytes. Each entry: (kind, low, high); "int" and "float" are inclusive ranges.
+# for terabytes. Each entry: (kind, low, high): "int" and "float" a number in the inclusive range,
+# "ints" an int or a list of 1-16 ints in it, "bool" True or False (the range unused).
 _PROBABILITY = ("float", 0.0, 1.0)
 _COUNT = ("int", 1, 100_000)
 _KWARG_RANGES: Dict[str, Tuple[str, float, float]] = {
