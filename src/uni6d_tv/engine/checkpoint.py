@@ -156,7 +156,8 @@ def _summary(value: Any) -> str:
 
 # Sane ranges of the builder kwargs that size the network or steer detection, checked before
 # anything is allocated: a checkpoint's spec is data, and representation_size=10**9 would ask
-# for terabytes. Each entry: (kind, low, high); "int" and "float" are inclusive ranges.
+# for terabytes. Each entry: (kind, low, high): "int" and "float" a number in the inclusive range,
+# "ints" an int or a list of 1-16 ints in it, "bool" True or False (the range unused).
 _PROBABILITY = ("float", 0.0, 1.0)
 _COUNT = ("int", 1, 100_000)
 _KWARG_RANGES: Dict[str, Tuple[str, float, float]] = {
@@ -460,7 +461,10 @@ def load_model(
             f"{source} records no model spec (fit ran without model_spec): build the model yourself and "
             "load_state_dict(checkpoint['model'])"
         )
-    spec = ModelSpec.from_dict(ckpt["model_spec"])
+    try:
+        spec = ModelSpec.from_dict(ckpt["model_spec"])
+    except (KeyError, TypeError, ValueError) as exc:  # e.g. a channel config out of its ranges
+        raise ValueError(f"{source} holds a model_spec that cannot be read: {exc}") from exc
     if arch_prefix is not None and not spec.arch.startswith(arch_prefix):
         raise ValueError(
             f"{source} holds a {spec.arch!r} model; this command needs a {arch_prefix}* architecture"
