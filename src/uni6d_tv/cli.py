@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "uni6d_tv.synth.command",
     "uni6d_tv.engine.train_command",
     "uni6d_tv.engine.eval_command",
+    "uni6d_tv.engine.score_command",
     "uni6d_tv.engine.predict_command",
     "uni6d_tv.demo",
 )

@@ -8,11 +8,27 @@
   per-object table (:class:`PoseReport`), pooled and averaged over classes.
 * :class:`CocoEvaluator` - COCO box and mask mAP through pycocotools.
 * :mod:`~uni6d_tv.metrics.bop_results` - the BOP challenge results CSV, written and read.
+* :mod:`~uni6d_tv.metrics.bop` - the BOP 2019-2020 score: MSSD, MSPD, VSD, symmetry
+  transformations and the Average Recall (:class:`BopScorer`).
 
 Convention: metres; ``x_cam = R x_obj + t`` (see :mod:`uni6d_tv.geometry`).
 """
 
 from .auc import accuracy_below, vocap_auc
+from .bop import (
+    BOP_ERROR_TYPES,
+    BopImage,
+    BopObjectScores,
+    BopScorer,
+    BopScores,
+    load_bop_images,
+    mspd_error,
+    mssd_error,
+    open_bop_split,
+    read_bop_target_counts,
+    symmetry_transforms,
+    vsd_error,
+)
 from .bop_results import BOP_RESULTS_HEADER, BopResult, bop_results_from_prediction, read_bop_results, write_bop_results
 from .coco import COCO_STAT_NAMES, CocoEvaluator
 from .evaluator import PoseEvaluator, match_instances
@@ -21,6 +37,7 @@ from .pose_errors import (
     add_error,
     add_or_add_s_error,
     add_s_error,
+    rotation_error,
     translation_error,
 )
 from .report import PoseMetrics, PoseReport
@@ -30,6 +47,7 @@ __all__ = [
     "add_s_error",
     "add_or_add_s_error",
     "translation_error",
+    "rotation_error",
     "DEFAULT_CHUNK_SIZE",
     "vocap_auc",
     "accuracy_below",
@@ -44,4 +62,16 @@ __all__ = [
     "bop_results_from_prediction",
     "write_bop_results",
     "read_bop_results",
+    "BOP_ERROR_TYPES",
+    "symmetry_transforms",
+    "mssd_error",
+    "mspd_error",
+    "vsd_error",
+    "BopImage",
+    "read_bop_target_counts",
+    "load_bop_images",
+    "open_bop_split",
+    "BopScorer",
+    "BopScores",
+    "BopObjectScores",
 ]

@@ -24,6 +24,8 @@ The arguments of :func:`add_error`, :func:`add_s_error` and :func:`add_or_add_s_
   to the *nearest* estimated-posed point, ``mean_x min_y ||(R* x + t*) - (R y + t)||``, the
   direction the YCB-Video toolbox and the BOP toolkit use. The nearest neighbours are exact.
 * **ADD(S)**: ADD-S for the symmetric classes, ADD for the others.
+* **rotation error** (the BOP toolkit's ``re``; Hodaň et al. 2016, "On Evaluation of 6D Object
+  Pose Estimation"): the angle of ``R_pred R_gt^T``, in degrees.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ __all__ = [
     "add_s_error",
     "add_or_add_s_error",
     "translation_error",
+    "rotation_error",
 ]
 
 #: Point pairs held at once: 2**24 distances are 64 MiB in float32.
@@ -221,3 +224,27 @@ def translation_error(t_pred: Tensor, t_gt: Tensor) -> Tensor:
             f"t_pred and t_gt must both be [N, 3] translations, got {tuple(t_pred.shape)} and {tuple(t_gt.shape)}"
         )
     return (t_pred - t_gt.to(t_pred)).norm(dim=-1)
+
+
+def rotation_error(R_pred: Tensor, R_gt: Tensor) -> Tensor:
+    """The angle of the rotation between estimated and ground-truth rotations, in degrees.
+
+    ``arccos((trace(R_pred R_gt^T) - 1) / 2)``, the cosine clipped to ``[-1, 1]`` against
+    rounding (Hodaň et al. 2016, "On Evaluation of 6D Object Pose Estimation", the BOP
+    toolkit's ``re``). It ignores symmetries, as the 5 deg / 5 cm accuracy does.
+
+    Args:
+        R_pred (Tensor): ``[N, 3, 3]`` estimated rotations.
+        R_gt (Tensor): ``[N, 3, 3]`` ground-truth rotations.
+
+    Returns:
+        Tensor: ``[N]`` angles in degrees, in ``[0, 180]``.
+    """
+    if R_pred.ndim != 3 or R_pred.shape[-2:] != (3, 3) or R_pred.shape != R_gt.shape:
+        raise ValueError(
+            f"R_pred and R_gt must both be [N, 3, 3] rotations, got {tuple(R_pred.shape)} and {tuple(R_gt.shape)}"
+        )
+    R_gt = R_gt.to(R_pred)
+    # trace(A B^T) is the sum of the element-wise product
+    cosine = (((R_pred * R_gt).sum(dim=(-2, -1)) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.arccos(cosine))

@@ -16,7 +16,27 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
 
-__all__ = ["PoseMetrics", "PoseReport"]
+__all__ = ["PoseMetrics", "PoseReport", "write_text_atomically"]
+
+
+def write_text_atomically(path: Union[str, os.PathLike], text: str, *, what: str = "file") -> Path:
+    """Write ``text`` to ``path`` through a temporary file renamed into place.
+
+    Raises:
+        FileNotFoundError: if the parent folder does not exist (``what`` names the file).
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"cannot write the {what} {path}: folder {path.parent} does not exist")
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "w", newline="") as handle:
+            handle.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        os.unlink(temporary)
+        raise
+    return path
 
 
 @dataclass(frozen=True)
@@ -94,22 +114,11 @@ class PoseReport:
         Raises:
             FileNotFoundError: if the parent folder does not exist.
         """
-        path = Path(path)
-        if not path.parent.is_dir():
-            raise FileNotFoundError(f"cannot write the metrics CSV {path}: folder {path.parent} does not exist")
         buffer = io.StringIO()
         writer = csv.DictWriter(buffer, fieldnames=[f.name for f in fields(PoseMetrics)], lineterminator="\n")
         writer.writeheader()
         writer.writerows(self.as_dicts())
-        descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(descriptor, "w", newline="") as handle:
-                handle.write(buffer.getvalue())
-            os.replace(temporary, path)
-        except BaseException:
-            os.unlink(temporary)
-            raise
-        return path
+        return write_text_atomically(path, buffer.getvalue(), what="metrics CSV")
 
     def _table(self) -> Tuple[List[str], List[List[str]]]:
         header = [
