@@ -79,6 +79,12 @@ def test_synth_train_eval_predict_end_to_end(synth_data, tmp_path, capsys):
     assert bop_csv.read_text().splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
     summary = json.loads((evaluation / "summary.json").read_text())
     assert summary["images"] == 2 and 0.0 <= summary["add_s_auc"] <= 1.0
+    # the BOP 2019 average recall, on models/ (a synthetic folder has no models_eval/)
+    assert "AR_MSSD" in printed and "metrics on models/" in printed and "5deg5cm" in printed
+    assert summary["eval_models"] == "models" and 0.0 <= summary["bop_ar"] <= 1.0
+    assert list(csv.DictReader((evaluation / "bop_scores.csv").open()))[-1]["name"] == "all (pooled)"
+    coco_results = json.loads(bop_csv.with_suffix(".json").read_text())
+    assert coco_results and {"scene_id", "image_id", "category_id", "score", "bbox", "segmentation"} <= set(coco_results[0])
 
     predictions = tmp_path / "pred"
     scene = synth_data / "train_synt" / "000000"

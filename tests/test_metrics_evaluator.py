@@ -382,3 +382,27 @@ def test_evaluator_on_cuda_matches_cpu():
     for cpu, cuda in zip(reports[0].as_dicts(), reports[1].as_dicts()):
         for key, value in cpu.items():
             assert cuda[key] == (pytest.approx(value, nan_ok=True) if isinstance(value, float) else value), key
+
+
+def test_rotation_error_and_the_5_degree_5_cm_accuracy():
+    points = {1: torch.randn(30, 3, dtype=torch.float64) * 0.05}
+    R_gt = torch.eye(3, dtype=torch.float64).expand(4, 3, 3)
+    t_gt = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(4, 3)
+    # 3 deg and 2 cm (passes), 7 deg (fails), 6 cm (fails), and a miss
+    angles = torch.tensor([3.0, 7.0, 0.0])
+    R_pred = torch.as_tensor(Rotation.from_euler("z", angles.numpy()[:, None], degrees=True).as_matrix())
+    t_pred = t_gt[:3] + torch.tensor([[0.02, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.06, 0.0]], dtype=torch.float64)
+    evaluator = PoseEvaluator(model_points=points)
+    for i in range(4):
+        shown = [i] if i < 3 else []
+        evaluator.update([prediction([1] * len(shown), [0.9] * len(shown), R_pred[shown], t_pred[shown])],
+                         [target([1], R_gt[i : i + 1], t_gt[i : i + 1])])  # fmt: skip
+    errors = evaluator.instance_errors()["rotation_error"]
+    assert errors[:3].tolist() == pytest.approx([3.0, 7.0, 0.0], abs=1e-4) and math.isinf(errors[3])
+    report = evaluator.compute()
+    assert report.pooled.rotation_translation_accuracy == pytest.approx(0.25)
+    assert report.pooled.rotation_error == pytest.approx(10.0 / 3, abs=1e-4)
+    assert "5deg5cm" in report.to_text() and "R err (deg)" in report.to_markdown()
+    assert "ADD-S AUC" not in report.to_text(["linemod"]) and "ADD(S)<0.1d" in report.to_text(["linemod"])
+    with pytest.raises(ValueError, match="unknown metric sets"):
+        report.to_text(["coco"])

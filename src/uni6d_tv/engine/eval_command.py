@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 from .cli_common import add_command_parser, add_dataset_arguments, open_dataset, output_folder, resolve_device
@@ -17,9 +18,13 @@ examples:
   uni6d eval --data bop/ycbv --split test --targets-file test_targets_bop19.json \\
       --checkpoint runs/ycbv/last.pt --out runs/ycbv/eval
 
-Prints the per-object table (ADD-S AUC, ADD(S) AUC, ADD-S < 2 cm, ADD(S) < 0.1 d) and COCO
-box and mask mAP, and writes into --out: pose_metrics.csv and .md, coco_metrics.json,
-summary.json and the BOP results CSV (METHOD_DATASET-SPLIT.csv, for the BOP toolkit).
+Prints the per-object table (ADD-S AUC, ADD(S) AUC, ADD-S < 2 cm, ADD(S) < 0.1 d, 5 deg 5 cm,
+mean translation and rotation errors), for a BOP dataset the BOP 2019 average recall
+(AR_VSD, AR_MSSD, AR_MSPD, AR) and COCO box and mask mAP, and writes into --out:
+pose_metrics.csv and .md, bop_scores.csv, coco_metrics.json, summary.json, the BOP results
+CSV (METHOD_DATASET-SPLIT.csv, for the BOP toolkit) and beside it the BOP COCO-style
+detection and segmentation results (METHOD_DATASET-SPLIT.json). The metrics are computed on
+models_eval/ when the dataset has it (--eval-models).
 """
 
 
@@ -42,6 +47,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--score-threshold", type=float, default=0.0, help="ignore detections below this score")
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
     parser.add_argument("--method", default="uni6d", help="method name of the BOP results file (default uni6d)")
+    parser.add_argument("--metrics", metavar="SETS",
+                        help="comma-separated score sets of ycbv, linemod, bop (default: all; bop only for a BOP dataset)")
+    parser.add_argument("--eval-models", metavar="DIR", default="auto",
+                        help="BOP model folder the metrics use; default: models_eval when the dataset has it, "
+                             "else the --models-dir models")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run)
     return parser
@@ -61,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     """Evaluate as the parsed arguments say."""
     import torch.utils.data
 
-    from ..metrics import COCO_STAT_NAMES, write_bop_results
+    from ..metrics import COCO_STAT_NAMES, write_bop_coco_results, write_bop_results
     from .checkpoint import load_model
     from .evaluate import DatasetClasses, evaluate
 
@@ -80,7 +90,9 @@ def run(args: argparse.Namespace) -> int:
         label_map=label_map,
         targets_file=args.targets_file,
     )
-    classes = DatasetClasses.of(dataset)
+    metric_sets = _metric_sets(args.metrics, args.dataset_format)
+    eval_models, eval_models_name = _evaluation_models(args, dataset)
+    classes = DatasetClasses.of(dataset, models=eval_models)
     evaluated = dataset
     if args.max_images is not None:
         evaluated = torch.utils.data.Subset(dataset, range(min(args.max_images, len(dataset))))
@@ -96,13 +108,23 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
 
+    bop_scores = None
+    if "bop" in metric_sets:
+        from ..metrics import BopScorer, load_bop_images
+
+        images = load_bop_images(dataset, targets_file=args.targets_file)[: len(evaluated)]
+        bop_scores = BopScorer(eval_models or dataset.models, models_name=eval_models_name).score(images, result.bop_results)
+
     out.mkdir(parents=True, exist_ok=True)
     dataset_name = Path(args.data).resolve().name
     written = {
         "pose table (CSV)": result.report.to_csv(out / "pose_metrics.csv"),
         "BOP results": write_bop_results(out / f"{args.method}_{dataset_name}-{args.split}.csv", result.bop_results),
     }
-    (out / "pose_metrics.md").write_text(result.report.to_markdown())
+    written["BOP COCO results"] = write_bop_coco_results(written["BOP results"].with_suffix(".json"), result.bop_coco_results)
+    if bop_scores is not None:
+        written["BOP scores"] = bop_scores.to_csv(out / "bop_scores.csv")
+    (out / "pose_metrics.md").write_text(result.report.to_markdown(metric_sets))
     written["pose table (Markdown)"] = out / "pose_metrics.md"
     (out / "coco_metrics.json").write_text(json.dumps(_json_ready(result.coco), indent=2) + "\n")
     written["COCO metrics"] = out / "coco_metrics.json"
@@ -113,16 +135,55 @@ def run(args: argparse.Namespace) -> int:
         "split": args.split,
         "images": len(evaluated),
         "seconds_per_image": result.seconds_per_image,
+        "eval_models": eval_models_name,
         **result.summary(),
+        **(bop_scores.summary() if bop_scores is not None else {}),
         "per_class": result.report.as_dicts(),
     }
+    if bop_scores is not None:
+        summary["bop_per_object"] = bop_scores.as_dicts()
     (out / "summary.json").write_text(json.dumps(_json_ready(summary), indent=2) + "\n")
     written["summary"] = out / "summary.json"
 
-    print(result.report.to_text(), end="")
+    print(f"metrics on {eval_models_name}/ of {args.data}")
+    if {"ycbv", "linemod"} & set(metric_sets):
+        print(result.report.to_text(metric_sets), end="")
+    if bop_scores is not None:
+        print(bop_scores.to_text(), end="")
     for iou_type, stats in result.coco.items():
         print(f"COCO {iou_type:<4} " + "  ".join(f"{k} {100 * stats[k]:.1f}" for k in COCO_STAT_NAMES[:3]))
     print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}")
     for what, path in written.items():
         print(f"  {what + ':':<24}{path}")
     return 0
+
+
+def _metric_sets(text, dataset_format: str):
+    """The ``--metrics`` sets; by default all, BOP's only for a BOP dataset."""
+    from ..metrics import METRIC_SETS
+
+    if text is None:
+        return ("ycbv", "linemod", "bop") if dataset_format == "bop" else ("ycbv", "linemod")
+    sets = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = sorted(set(sets) - set(METRIC_SETS))
+    if unknown or not sets:
+        raise ValueError(f"--metrics takes a comma-separated list of {', '.join(METRIC_SETS)}, got {text!r}")
+    if "bop" in sets and dataset_format != "bop":
+        raise ValueError("--metrics bop needs a BOP dataset (--dataset-format bop): it reads depth and scene_gt_info")
+    return sets
+
+
+def _evaluation_models(args: argparse.Namespace, dataset):
+    """The models the metrics use (``None``: the dataset's own) and their folder's name."""
+    from ..datasets import load_bop_models
+
+    if args.dataset_format != "bop":
+        return None, "models"
+    name = args.eval_models
+    if name == "auto":
+        name = "models_eval" if (Path(args.data) / "models_eval" / "models_info.json").is_file() else args.models_dir
+    if name == args.models_dir:
+        return None, name
+    models = load_bop_models(Path(args.data) / name, obj_ids=sorted(dataset.models))
+    # the dataset's names, so both tables name the objects alike
+    return {obj_id: replace(models[obj_id], name=dataset.models[obj_id].name) for obj_id in models}, name

@@ -9,7 +9,7 @@ turns every image's detections into BOP results.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
@@ -41,13 +41,18 @@ class DatasetClasses:
     obj_ids: Dict[int, int]
 
     @classmethod
-    def of(cls, dataset: Dataset) -> "DatasetClasses":
+    def of(cls, dataset: Dataset, *, models: Optional[Mapping[int, Any]] = None) -> "DatasetClasses":
         """Read them from a ``BOPDataset`` / ``YCBVideoDataset`` (its ``models`` and ``label_map``).
+
+        Args:
+            dataset (Dataset): the dataset.
+            models (Mapping[int, ObjectModel], optional): evaluate on these models instead of
+                the dataset's (e.g. BOP's ``models_eval``), keyed by the same object ids.
 
         Raises:
             ValueError: if the dataset has no object models.
         """
-        models = getattr(dataset, "models", None)
+        models = models if models is not None else getattr(dataset, "models", None)
         label_map = getattr(dataset, "label_map", None)
         if models is None or label_map is None:
             raise ValueError(
@@ -74,12 +79,15 @@ class EvaluationResult:
         coco (dict[str, dict[str, float]]): COCO ``bbox`` and ``segm`` statistics.
         bop_results (list[BopResult]): every detection, for a BOP results CSV.
         seconds_per_image (float): mean model time per image.
+        bop_coco_results (list[dict]): every detection as a BOP COCO-style result (box and
+            mask), for the BOP 2D detection and segmentation tasks.
     """
 
     report: Any
     coco: Dict[str, Dict[str, float]]
     bop_results: List[Any]
     seconds_per_image: float
+    bop_coco_results: List[Dict[str, Any]] = field(default_factory=list)
 
     def summary(self) -> Dict[str, float]:
         """Headline numbers, flat (pose summary plus ``bbox_AP``, ``segm_AP``, ...)."""
@@ -140,7 +148,7 @@ def evaluate(
     Raises:
         ValueError: an empty dataset, or a model whose outputs have no poses.
     """
-    from ..metrics import CocoEvaluator, bop_results_from_prediction
+    from ..metrics import CocoEvaluator, bop_coco_results_from_prediction, bop_results_from_prediction
 
     if len(dataset) == 0:
         raise ValueError("the evaluation dataset is empty: expected at least one (frame, target) sample")
@@ -150,6 +158,7 @@ def evaluate(
     poses = pose_evaluator(classes, score_threshold=score_threshold)
     coco = CocoEvaluator(iou_types=("bbox", "segm"))
     bop_results: List[Any] = []
+    bop_coco_results: List[Dict[str, Any]] = []
     model.eval().to(device)
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=collate_fn)
     seconds, images_done = 0.0, 0
@@ -183,7 +192,16 @@ def evaluate(
                 time=elapsed,
                 obj_ids=classes.obj_ids,
             )
-    return EvaluationResult(poses.compute(), coco.compute(), bop_results, seconds / max(images_done, 1))
+            bop_coco_results += bop_coco_results_from_prediction(
+                {k: output[k][known] for k in ("boxes", "labels", "scores", "masks") if k in output},
+                scene_id=int(scene_id),
+                im_id=int(im_id),
+                time=elapsed,
+                obj_ids=classes.obj_ids,
+            )
+    return EvaluationResult(
+        poses.compute(), coco.compute(), bop_results, seconds / max(images_done, 1), bop_coco_results
+    )
 
 
 def fit_evaluator(classes: Optional[DatasetClasses] = None, **kwargs: Any):

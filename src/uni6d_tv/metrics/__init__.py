@@ -30,7 +30,7 @@ from .bop import (
     vsd_error,
 )
 from .bop_results import BOP_RESULTS_HEADER, BopResult, bop_results_from_prediction, read_bop_results, write_bop_results
-from .coco import COCO_STAT_NAMES, CocoEvaluator
+from .coco import COCO_STAT_NAMES, CocoEvaluator, bop_coco_results_from_prediction, write_bop_coco_results
 from .evaluator import PoseEvaluator, match_instances
 from .pose_errors import (
     DEFAULT_CHUNK_SIZE,
@@ -40,7 +40,7 @@ from .pose_errors import (
     rotation_error,
     translation_error,
 )
-from .report import PoseMetrics, PoseReport
+from .report import METRIC_SETS, PoseMetrics, PoseReport
 
 __all__ = [
     "add_error",
@@ -55,8 +55,11 @@ __all__ = [
     "PoseEvaluator",
     "PoseMetrics",
     "PoseReport",
+    "METRIC_SETS",
     "CocoEvaluator",
     "COCO_STAT_NAMES",
+    "bop_coco_results_from_prediction",
+    "write_bop_coco_results",
     "BopResult",
     "BOP_RESULTS_HEADER",
     "bop_results_from_prediction",

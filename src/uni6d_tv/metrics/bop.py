@@ -786,6 +786,7 @@ class BopScorer:
         max_sym_disc_step: float = BOP_MAX_SYM_DISC_STEP,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
     ) -> None:
+        self._settings = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         unknown = sorted(set(errors) - set(BOP_ERROR_TYPES))
         if unknown or not errors:
             raise ValueError(f"errors must be a non-empty subset of {BOP_ERROR_TYPES}, got {list(errors)}")
@@ -814,6 +815,7 @@ class BopScorer:
             for obj_id, model in self.models.items()
         }
         self._view = None
+        self._ray_lengths_cache: Tuple[Any, Optional[np.ndarray]] = (None, None)
         if "vsd" in self.errors:
             from ..synth.renderer import RaycastRenderer
 
@@ -825,6 +827,13 @@ class BopScorer:
             self._view = _CropRenderer(RaycastRenderer(meshes), vertices)
 
     # --- errors of one image ----------------------------------------------------------------
+    def _ray_lengths_of(self, image: BopImage) -> np.ndarray:
+        """:func:`_ray_lengths` of the image's camera, kept while the camera stays the same."""
+        key = (image.width, image.height, image.K.tobytes())
+        if self._ray_lengths_cache[0] != key:
+            self._ray_lengths_cache = (key, _ray_lengths(image.K, image.width, image.height))
+        return self._ray_lengths_cache[1]
+
     def _targets(self, image: BopImage) -> Tuple[Dict[int, int], np.ndarray]:
         """``obj_id -> estimates evaluated`` and the ``[M]`` mask of target instances."""
         visible = image.visib_fract >= self.visib_gt_min
@@ -884,7 +893,7 @@ class BopScorer:
                 group.errors["mspd"] = (mspd * (BOP_MSPD_REFERENCE_WIDTH / image.width)).reshape(E, G, 1).numpy()
             if "vsd" in self.errors:
                 if test_distance is None:
-                    ray_lengths = _ray_lengths(image.K, image.width, image.height)
+                    ray_lengths = self._ray_lengths_of(image)
                     test_distance = image.load_depth() * ray_lengths
                 vsd = np.ones((E, G, len(self.vsd_taus)))
                 estimate_crops: Dict[int, Optional[_DistanceCrop]] = {}
@@ -902,23 +911,46 @@ class BopScorer:
         return groups
 
     # --- the score ------------------------------------------------------------------------------
-    def score(self, images: Sequence[BopImage], estimates: Iterable[BopResult]) -> BopScores:
+    def score(self, images: Sequence[BopImage], estimates: Iterable[BopResult], *, workers: int = 1) -> BopScores:
         """The BOP recalls and average recalls of ``estimates`` on ``images``.
 
         Estimates of images that are not in ``images`` are ignored, as the BOP toolkit
         ignores estimates outside the test targets.
 
+        Args:
+            images (Sequence[BopImage]): the ground truth.
+            estimates (Iterable[BopResult]): the estimates (any order).
+            workers (int): processes computing the errors, each on a share of the images with
+                its own ray caster (``spawn``-started: a script calling this with
+                ``workers > 1`` needs an ``if __name__ == "__main__":`` guard); 1 computes
+                them here.
+
         Raises:
             ValueError: if no image has a target, or an image annotates an object without a model.
         """
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be a positive int, got {workers!r}")
         by_image: Dict[Tuple[int, int], List[BopResult]] = {}
         for estimate in estimates:
             if not isinstance(estimate, BopResult):
                 raise TypeError(f"estimates must be BopResult entries, got {type(estimate).__name__}")
             by_image.setdefault((estimate.scene_id, estimate.im_id), []).append(estimate)
+        work = [(image, by_image.get((image.scene_id, image.im_id), [])) for image in images]
         groups: List[_Group] = []
-        for image in images:
-            groups += self.image_groups(image, by_image.get((image.scene_id, image.im_id), []))
+        if workers > 1 and len(work) > 1:
+            import multiprocessing
+
+            # small batches in order: the processes share the images as they finish them
+            batches = [work[i : i + _IMAGES_PER_TASK] for i in range(0, len(work), _IMAGES_PER_TASK)]
+            context = multiprocessing.get_context("spawn")
+            with context.Pool(min(workers, len(batches)), _start_worker, (self._settings,)) as pool:
+                for part in pool.imap(_worker_groups, batches):
+                    groups += part
+                pool.close()
+                pool.join()
+        else:
+            for image, image_estimates in work:
+                groups += self.image_groups(image, image_estimates)
         return self.scores_of(groups)
 
     def scores_of(self, groups: Sequence[_Group]) -> BopScores:
@@ -939,8 +971,13 @@ class BopScorer:
                 if group.obj_id not in targets or error not in group.errors:
                     continue
                 column = obj_ids.index(group.obj_id)
+                values = group.errors[error]
+                if values.shape[:2] == (1, 1):  # the common case, one estimate of one instance: no matching
+                    passed = values[0, 0][[k for k, _ in settings]] < np.array([th for _, th in settings])
+                    matched[:, column] += passed & group.valid[0]
+                    continue
                 for s, (k, threshold) in enumerate(settings):
-                    matched[s, column] += _matched_count(group.errors[error][:, :, k], group.valid, threshold)
+                    matched[s, column] += _matched_count(values[:, :, k], group.valid, threshold)
             counts = np.array([targets[i] for i in obj_ids], dtype=np.float64)
             recalls[error] = tuple(float(v) for v in matched.sum(axis=1) / counts.sum())
             object_ar[error] = dict(zip(obj_ids, (matched / counts).mean(axis=0).tolist()))
@@ -956,3 +993,17 @@ class BopScorer:
         )
         overall = row("all (pooled)", None, sum(targets.values()), {e: float(np.mean(recalls[e])) for e in self.errors})
         return BopScores(per_object=per_object, overall=overall, recalls=recalls, models=self.models_name)
+
+
+_IMAGES_PER_TASK = 4
+_worker_scorer: Optional[BopScorer] = None  # the BopScorer of a worker process
+
+
+def _start_worker(settings: Dict[str, Any]) -> None:
+    global _worker_scorer
+    torch.set_num_threads(1)  # the processes already share the cores
+    _worker_scorer = BopScorer(**settings)
+
+
+def _worker_groups(batch: Sequence[Tuple[BopImage, List[BopResult]]]) -> List[_Group]:
+    return [group for image, estimates in batch for group in _worker_scorer.image_groups(image, estimates)]

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import io
-from typing import Any, Dict, List, Mapping, Sequence, Tuple
+import json
+import os
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -21,8 +24,9 @@ from torch import Tensor
 
 from ._distributed import gather_from_all_processes
 from ._inputs import image_id_of
+from .report import write_text_atomically
 
-__all__ = ["COCO_STAT_NAMES", "CocoEvaluator"]
+__all__ = ["COCO_STAT_NAMES", "CocoEvaluator", "bop_coco_results_from_prediction", "write_bop_coco_results"]
 
 #: The twelve numbers of ``COCOeval.summarize``, in its order.
 COCO_STAT_NAMES = (
@@ -211,3 +215,66 @@ class CocoEvaluator:
                 evaluation.summarize()
             results[iou_type] = dict(zip(COCO_STAT_NAMES, (float(s) for s in evaluation.stats)))
         return results
+
+
+def bop_coco_results_from_prediction(
+    prediction: Mapping[str, Tensor],
+    *,
+    scene_id: int,
+    im_id: int,
+    time: float = -1.0,
+    obj_ids: Optional[Mapping[int, int]] = None,
+    mask_threshold: float = 0.5,
+) -> List[Dict[str, Any]]:
+    """One image's detections as BOP 2022 COCO-style results (2D detection and segmentation).
+
+    Each entry has ``scene_id``, ``image_id`` (BOP's ``im_id``), ``category_id`` (the BOP
+    object id), ``score``, ``bbox`` (``[x, y, width, height]`` pixels), ``segmentation`` (the
+    mask at or above ``mask_threshold``, COCO run-length encoded, ``counts`` as a string) and
+    ``time`` (the image's run time in seconds, ``-1`` if unknown), as the BOP toolkit's
+    ``eval_bop22_coco.py`` reads them. Without ``masks`` the entries have no segmentation.
+
+    Args:
+        prediction (dict): ``boxes [N, 4]`` (``xyxy``), ``labels [N]``, ``scores [N]``, and
+            optionally ``masks [N, 1, H, W]`` probabilities (or ``[N, H, W]``).
+        scene_id (int), im_id (int): the BOP image.
+        time (float): seconds, ``-1`` if unknown.
+        obj_ids (Mapping[int, int], optional): BOP object id of each label (identity by default).
+        mask_threshold (float): mask probabilities at or above this are foreground.
+    """
+    n = _check(prediction, ("boxes", "labels", "scores"), "prediction")
+    labels = prediction["labels"].tolist()
+    if obj_ids is not None:
+        unknown = sorted(set(labels) - set(obj_ids))
+        if unknown:
+            raise ValueError(f"labels {unknown} have no BOP object id in obj_ids {dict(obj_ids)}")
+    boxes = _xywh(prediction["boxes"]).tolist()
+    scores = prediction["scores"].detach().cpu().tolist()
+    rles: List[Any] = [None] * n
+    if "masks" in prediction:
+        masks = prediction["masks"]
+        masks = masks[:, 0] if masks.ndim == 4 else masks
+        rles = _rle(masks >= mask_threshold)
+    results = []
+    for label, box, score, rle in zip(labels, boxes, scores, rles):
+        entry = {
+            "scene_id": int(scene_id),
+            "image_id": int(im_id),
+            "category_id": int(obj_ids[label] if obj_ids is not None else label),
+            "score": float(score),
+            "bbox": [float(v) for v in box],
+            "time": float(time),
+        }
+        if rle is not None:
+            entry["segmentation"] = {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
+        results.append(entry)
+    return results
+
+
+def write_bop_coco_results(path: Union[str, os.PathLike], results: Iterable[Mapping[str, Any]]) -> Path:
+    """Write :func:`bop_coco_results_from_prediction` entries as a BOP COCO results JSON, atomically.
+
+    The BOP toolkit wants the file named ``METHOD_DATASET-SPLIT.json``; the name is left to
+    the caller.
+    """
+    return write_text_atomically(path, json.dumps(list(results)) + "\n", what="BOP COCO results JSON")

@@ -28,14 +28,14 @@ from ..datasets.object_models import point_set_diameter
 from ._distributed import gather_from_all_processes
 from ._inputs import image_id_of
 from .auc import accuracy_below, vocap_auc
-from .pose_errors import DEFAULT_CHUNK_SIZE, _check_chunk_size, add_error, add_s_error, translation_error
+from .pose_errors import DEFAULT_CHUNK_SIZE, _check_chunk_size, add_error, add_s_error, rotation_error, translation_error
 from .report import _SCORES, PoseMetrics, PoseReport
 
 __all__ = ["match_instances", "PoseEvaluator"]
 
 _PREDICTION_KEYS = ("labels", "scores", "rotations", "translations")
 _TARGET_KEYS = ("labels", "rotations", "translations")
-_ERROR_KEYS = ("add_s", "add_or_add_s", "translation_error")
+_ERROR_KEYS = ("add_s", "add_or_add_s", "translation_error", "rotation_error")
 _RECORD_KEYS = ("image_id", "labels", "matched", "scores", *_ERROR_KEYS)
 
 
@@ -133,6 +133,8 @@ class PoseEvaluator:
         max_threshold (float): end of the AUC threshold sweep (metres).
         add_s_threshold (float): the ADD-S accuracy threshold (metres), YCB-Video's 2 cm.
         diameter_fraction (float): the ADD(S) accuracy threshold, a fraction of the diameter.
+        rotation_threshold (float): degrees, and translation_threshold (float): metres, of the
+            rotation-translation accuracy (the "5 deg, 5 cm" of pose estimation papers).
         score_threshold (float): predictions scoring below this are ignored.
         chunk_size (int): the most point-pair distances held at once by ADD-S.
         device (torch.device or str, optional): where errors are computed; defaults to the
@@ -152,6 +154,8 @@ class PoseEvaluator:
         max_threshold: float = 0.1,
         add_s_threshold: float = 0.02,
         diameter_fraction: float = 0.1,
+        rotation_threshold: float = 5.0,
+        translation_threshold: float = 0.05,
         score_threshold: float = 0.0,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         device: Optional[Union[torch.device, str]] = None,
@@ -161,6 +165,8 @@ class PoseEvaluator:
             ("max_threshold", max_threshold),
             ("add_s_threshold", add_s_threshold),
             ("diameter_fraction", diameter_fraction),
+            ("rotation_threshold", rotation_threshold),
+            ("translation_threshold", translation_threshold),
         ):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
@@ -184,6 +190,8 @@ class PoseEvaluator:
         self.max_threshold = float(max_threshold)
         self.add_s_threshold = float(add_s_threshold)
         self.diameter_fraction = float(diameter_fraction)
+        self.rotation_threshold = float(rotation_threshold)
+        self.translation_threshold = float(translation_threshold)
         self.score_threshold = float(score_threshold)
         self.chunk_size = chunk_size
         self._records: List[Dict[str, Tensor]] = []
@@ -372,6 +380,7 @@ class PoseEvaluator:
         errors["add_s"][hit] = add_s
         errors["add_or_add_s"][hit] = add_or_add_s
         errors["translation_error"][hit] = translation_error(t_pred, t_gt).cpu().to(torch.float64)
+        errors["rotation_error"][hit] = rotation_error(R_pred, R_gt).cpu().to(torch.float64)
         return errors
 
     def instance_errors(self) -> Dict[str, Tensor]:
@@ -381,7 +390,8 @@ class PoseEvaluator:
             dict[str, Tensor]: ``image_id`` (the target's ``image_id``, else the image's running
             index), ``labels``, ``matched`` (index of the matched prediction in its image, ``-1``
             for a miss), ``scores`` (``NaN`` for a miss) and the errors in metres ``add_s``,
-            ``add_or_add_s`` and ``translation_error`` (``inf`` for a miss).
+            ``add_or_add_s`` and ``translation_error``, and ``rotation_error`` in degrees
+            (``inf`` for a miss).
         """
         if not self._records:
             empty = {key: torch.zeros(0, dtype=torch.int64) for key in ("image_id", "labels", "matched")}
@@ -396,7 +406,11 @@ class PoseEvaluator:
         self, name: str, class_id: Optional[int], symmetric: Optional[bool], rows: Dict[str, Tensor]
     ) -> PoseMetrics:
         diameters = torch.tensor([self.diameters[int(k)] for k in rows["labels"]], dtype=torch.float64)
-        matched_errors = rows["translation_error"][rows["matched"] >= 0]
+        hit = rows["matched"] >= 0
+        matched_errors = rows["translation_error"][hit]
+        matched_rotations = rows["rotation_error"][hit]
+        # a miss has inf errors, so it never passes
+        close = (rows["rotation_error"] < self.rotation_threshold) & (rows["translation_error"] < self.translation_threshold)
         return PoseMetrics(
             name=name,
             class_id=class_id,
@@ -408,6 +422,8 @@ class PoseEvaluator:
             add_s_accuracy=accuracy_below(rows["add_s"], self.add_s_threshold),
             add_or_add_s_accuracy=accuracy_below(rows["add_or_add_s"], self.diameter_fraction * diameters),
             translation_error=float(matched_errors.mean()) if matched_errors.numel() else math.nan,
+            rotation_error=float(matched_rotations.mean()) if matched_rotations.numel() else math.nan,
+            rotation_translation_accuracy=float(close.double().mean()) if close.numel() else math.nan,
         )
 
     def compute(self) -> PoseReport:
@@ -438,7 +454,7 @@ class PoseEvaluator:
             symmetric=None,
             count=pooled.count,
             misses=pooled.misses,
-            **{key: class_mean(key) for key in (*_SCORES, "translation_error")},
+            **{key: class_mean(key) for key in (*_SCORES, "translation_error", "rotation_error")},
         )
         return PoseReport(
             per_class=tuple(per_class),
@@ -447,4 +463,6 @@ class PoseEvaluator:
             max_threshold=self.max_threshold,
             add_s_threshold=self.add_s_threshold,
             diameter_fraction=self.diameter_fraction,
+            rotation_threshold=self.rotation_threshold,
+            translation_threshold=self.translation_threshold,
         )

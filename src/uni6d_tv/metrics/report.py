@@ -14,9 +14,9 @@ import os
 import tempfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
-__all__ = ["PoseMetrics", "PoseReport", "write_text_atomically"]
+__all__ = ["METRIC_SETS", "PoseMetrics", "PoseReport", "write_text_atomically"]
 
 
 def write_text_atomically(path: Union[str, os.PathLike], text: str, *, what: str = "file") -> Path:
@@ -56,6 +56,11 @@ class PoseMetrics:
             the class diameter (LineMOD's ADD(-S) accuracy).
         translation_error (float): mean translation error of the matched instances, metres
             (``NaN`` without any).
+        rotation_error (float): mean rotation error of the matched instances, **degrees**
+            (``NaN`` without any).
+        rotation_translation_accuracy (float): fraction with a rotation error below the
+            report's ``rotation_threshold`` (degrees) and a translation error below its
+            ``translation_threshold`` (metres): the "5 deg, 5 cm" accuracy.
     """
 
     name: str
@@ -68,9 +73,17 @@ class PoseMetrics:
     add_s_accuracy: float
     add_or_add_s_accuracy: float
     translation_error: float
+    rotation_error: float = math.nan
+    rotation_translation_accuracy: float = math.nan
 
 
-_SCORES = ("add_s_auc", "add_or_add_s_auc", "add_s_accuracy", "add_or_add_s_accuracy")
+_SCORES = ("add_s_auc", "add_or_add_s_auc", "add_s_accuracy", "add_or_add_s_accuracy", "rotation_translation_accuracy")
+#: The sets of scores ``--metrics`` chooses: the table columns each one shows.
+METRIC_SETS = {
+    "ycbv": ("add_s_auc", "add_or_add_s_auc", "add_s_accuracy"),
+    "linemod": ("add_or_add_s_accuracy",),
+    "bop": (),
+}
 
 
 @dataclass(frozen=True)
@@ -84,6 +97,8 @@ class PoseReport:
         max_threshold (float): end of the AUC threshold sweep, metres.
         add_s_threshold (float): the ADD-S accuracy threshold, metres.
         diameter_fraction (float): the ADD(S) accuracy threshold as a fraction of the diameter.
+        rotation_threshold (float): degrees, and translation_threshold (float): metres, of the
+            rotation-translation accuracy.
     """
 
     per_class: Tuple[PoseMetrics, ...]
@@ -92,6 +107,8 @@ class PoseReport:
     max_threshold: float
     add_s_threshold: float
     diameter_fraction: float
+    rotation_threshold: float = 5.0
+    translation_threshold: float = 0.05
 
     def rows(self) -> List[PoseMetrics]:
         """The per-class rows, then the pooled row, then the class-mean row."""
@@ -106,6 +123,7 @@ class PoseReport:
         out = {key: getattr(self.pooled, key) for key in _SCORES}
         out.update({f"{key}_class_mean": getattr(self.class_mean, key) for key in _SCORES})
         out["translation_error"] = self.pooled.translation_error
+        out["rotation_error"] = self.pooled.rotation_error
         return out
 
     def to_csv(self, path: Union[str, os.PathLike]) -> Path:
@@ -120,34 +138,46 @@ class PoseReport:
         writer.writerows(self.as_dicts())
         return write_text_atomically(path, buffer.getvalue(), what="metrics CSV")
 
-    def _table(self) -> Tuple[List[str], List[List[str]]]:
-        header = [
-            "object",
-            "count",
-            "misses",
-            "ADD-S AUC",
-            "ADD(S) AUC",
-            f"ADD-S<{100 * self.add_s_threshold:g}cm",
-            f"ADD(S)<{self.diameter_fraction:g}d",
-            "t err (cm)",
-        ]
+    def _table(self, metric_sets: Sequence[str]) -> Tuple[List[str], List[List[str]]]:
+        unknown = sorted(set(metric_sets) - set(METRIC_SETS))
+        if unknown:
+            raise ValueError(f"unknown metric sets {unknown}; choose from {sorted(METRIC_SETS)}")
+        shown = [key for name in METRIC_SETS for key in METRIC_SETS[name] if name in metric_sets]
+        titles = {
+            "add_s_auc": "ADD-S AUC",
+            "add_or_add_s_auc": "ADD(S) AUC",
+            "add_s_accuracy": f"ADD-S<{100 * self.add_s_threshold:g}cm",
+            "add_or_add_s_accuracy": f"ADD(S)<{self.diameter_fraction:g}d",
+        }
+        accuracy = f"{self.rotation_threshold:g}deg{100 * self.translation_threshold:g}cm"
+        header = ["object", "count", "misses", *(titles[key] for key in shown), accuracy, "t err (cm)", "R err (deg)"]
         body = []
         for row in self.rows():
             name = f"{row.name}*" if row.symmetric else row.name
-            scores = [_percent(getattr(row, key)) for key in _SCORES]
-            body.append([name, str(row.count), str(row.misses), *scores, _centimetres(row.translation_error)])
+            scores = [_percent(getattr(row, key)) for key in (*shown, "rotation_translation_accuracy")]
+            errors = [_centimetres(row.translation_error), _degrees(row.rotation_error)]
+            body.append([name, str(row.count), str(row.misses), *scores, *errors])
         return header, body
 
-    def to_markdown(self) -> str:
-        """A Markdown table, scores in percent; ``*`` marks the symmetric classes."""
-        header, body = self._table()
+    def to_markdown(self, metric_sets: Sequence[str] = ("ycbv", "linemod")) -> str:
+        """A Markdown table, scores in percent; ``*`` marks the symmetric classes.
+
+        Args:
+            metric_sets (Sequence[str]): the columns to show, by :data:`METRIC_SETS` name;
+                the rotation-translation accuracy and the mean errors are always shown.
+        """
+        header, body = self._table(metric_sets)
         lines = ["| " + " | ".join(header) + " |", "|" + "|".join([" --- "] + [" ---: "] * (len(header) - 1)) + "|"]
         lines += ["| " + " | ".join(cells) + " |" for cells in body]
         return "\n".join(lines) + "\n"
 
-    def to_text(self) -> str:
-        """A fixed-width text table, scores in percent; ``*`` marks the symmetric classes."""
-        header, body = self._table()
+    def to_text(self, metric_sets: Sequence[str] = ("ycbv", "linemod")) -> str:
+        """A fixed-width text table, scores in percent; ``*`` marks the symmetric classes.
+
+        Args:
+            metric_sets (Sequence[str]): the columns to show, as for :meth:`to_markdown`.
+        """
+        header, body = self._table(metric_sets)
         widths = [max(len(cells[i]) for cells in [header, *body]) for i in range(len(header))]
 
         def line(cells: List[str]) -> str:
@@ -168,3 +198,7 @@ def _percent(value: float) -> str:
 
 def _centimetres(metres: float) -> str:
     return "-" if math.isnan(metres) else f"{100 * metres:.2f}"
+
+
+def _degrees(degrees: float) -> str:
+    return "-" if math.isnan(degrees) else f"{degrees:.2f}"
