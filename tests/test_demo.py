@@ -202,6 +202,7 @@ def test_tiny_demo_end_to_end(tmp_path):
             assert 0.0 <= summary[who][key] <= 1.0 and math.isfinite(summary[who][key])
     assert summary["learned"] == (summary["model"]["add_s_auc"] > summary["baseline"]["add_s_auc"])
     assert set(summary["coco"]) == {"bbox", "segm"}
+    assert 0.0 <= summary["bop"]["bop_ar"] <= 1.0 and "AR_MSSD" in text
     assert summary["seconds"]["total"] > 0
 
     assert "ADD-S AUC" in (out / "results.md").read_text()

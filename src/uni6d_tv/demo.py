@@ -37,7 +37,7 @@ from .engine.evaluate import DatasetClasses, pose_evaluator
 from .engine.overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png
 from .frame import ChannelConfig
 from .geometry import backproject
-from .metrics import CocoEvaluator, bop_results_from_prediction, write_bop_results
+from .metrics import BopScorer, CocoEvaluator, bop_results_from_prediction, load_bop_images, write_bop_results
 from .synth.generate import generate_dataset
 from .synth.objects import procedural_objects, ycb_objects
 from .synth.scene import SceneConfig
@@ -576,6 +576,8 @@ def _evaluate(
         "baseline": baseline_poses.compute(),
         "coco": coco.compute(),
         "bop_results": bop_results,
+        # the BOP 2019 average recall of the model on the same held-out images
+        "bop": BopScorer(test_set.models, models_name="models").score(load_bop_images(test_set), bop_results),
         "outputs": kept_outputs,
         "eval_points": eval_points,
     }
@@ -744,6 +746,7 @@ def _write_reports(
          *comparison, "", _verdict(result), "",
          "Uni6D per object (* = symmetric, scored with ADD-S):", model_report.to_text(),
          "Baseline per object:", baseline_report.to_text(),
+         f"Uni6D, {scores['bop'].to_text()}",
          detection, f"times: {times}", "",
          "overlays: ground truth | Uni6D | baseline (masks, 3D boxes of the posed models)",
          "outputs:", *where]  # fmt: skip
@@ -753,7 +756,8 @@ def _write_reports(
          f"## Pose accuracy, pooled over {instances} objects (%, AUC over 0-10 cm)", "",
          "| metric | Uni6D | baseline |", "| --- | ---: | ---: |", *[f"| {n} | {m} | {b} |" for n, m, b in rows], "",
          f"**{_verdict(result)}**", "", "## Uni6D per object", "", model_report.to_markdown(),
-         "## Baseline per object", "", baseline_report.to_markdown(), f"{detection}", "", f"Times: {times}.", ""]  # fmt: skip
+         "## Baseline per object", "", baseline_report.to_markdown(),
+         "## Uni6D, BOP 2019 average recall (%)", "", scores["bop"].to_markdown(), f"{detection}", "", f"Times: {times}.", ""]  # fmt: skip
     )
     paths["table_text"].write_text(text + "\n")
     paths["table_markdown"].write_text(markdown)
@@ -765,6 +769,7 @@ def _write_reports(
         "baseline": result.baseline,
         "learned": result.learned,
         "coco": coco,
+        "bop": scores["bop"].as_json(),
         "seconds": result.seconds,
         "seed": seed,
         "settings": settings.to_dict(),
