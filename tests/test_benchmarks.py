@@ -90,3 +90,14 @@ def test_gpu_check_dry_run(tmp_path):
     assert "ADD-S AUC" in completed.stdout and "ratio Uni6D / stock" in completed.stdout
     record = json.loads((tmp_path / "check" / "results.json").read_text())
     assert record["steps"] >= 1 and "add_s_auc" in record["summary"]
+
+
+def test_bench_bop_metrics_prints_the_scoring_time(capsys):
+    import bench_bop_metrics
+
+    bench_bop_metrics.main(["--num-images", "2", "--size", "96x72", "--detections", "4", "--objects", "procedural",
+                            "--workers", "1", "--gen-workers", "1"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert out.startswith("command: ") and "load average at start:" in out
+    assert "split: 2 images 96x72" in out and "8 detections" in out and "AR_VSD" in out
+    assert re.search(r"1 scoring process\(es\): \d+\.\d s in all .* CPU time \d+\.\d s; load average after: ", out)

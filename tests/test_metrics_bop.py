@@ -290,3 +290,23 @@ def test_bop_coco_results_hold_boxes_and_run_length_masks(tmp_path):
     assert mask_utils.area(loaded[1]["segmentation"]) == 0
     with pytest.raises(ValueError, match="no BOP object id"):
         bop_coco_results_from_prediction(prediction, scene_id=3, im_id=7, obj_ids={1: 11})
+
+
+def test_worker_processes_give_the_same_scores(two_objects):
+    models, image = two_objects
+    images = [image, replace(image, im_id=2)]
+    estimates = _estimates(images[0], shift=(0.004, 0.0, 0.01)) + _estimates(images[1], shift=(0.0, 0.02, 0.0))
+    scorer = BopScorer(models)
+    assert scorer.score(images, estimates, workers=2) == scorer.score(images, estimates)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [(["--metrics", "ycbv,coco"], "--metrics takes a comma-separated list"),
+     (["--metrics", "bop", "--dataset-format", "ycbv"], "--metrics bop needs a BOP dataset")],
+)  # fmt: skip
+def test_uni6d_eval_refuses_unknown_metric_sets_before_loading_anything(synth_test_split, tmp_path, capsys, extra, message):
+    argv = ["eval", "--data", str(synth_test_split), "--checkpoint", str(tmp_path / "none.pt"), "--out", str(tmp_path / "o")]
+    with pytest.raises(SystemExit) as excinfo:
+        main(argv + extra)
+    assert excinfo.value.code == 2 and message in capsys.readouterr().err

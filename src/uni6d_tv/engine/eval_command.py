@@ -76,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from .evaluate import DatasetClasses, evaluate
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
+    metric_sets = _metric_sets(args.metrics, args.dataset_format)
     if args.max_images is not None and args.max_images < 1:
         raise ValueError(f"--max-images must be positive, got {args.max_images}")
     device = resolve_device(args.device)
@@ -90,12 +91,16 @@ def run(args: argparse.Namespace) -> int:
         label_map=label_map,
         targets_file=args.targets_file,
     )
-    metric_sets = _metric_sets(args.metrics, args.dataset_format)
     eval_models, eval_models_name = _evaluation_models(args, dataset)
     classes = DatasetClasses.of(dataset, models=eval_models)
     evaluated = dataset
     if args.max_images is not None:
         evaluated = torch.utils.data.Subset(dataset, range(min(args.max_images, len(dataset))))
+    bop_images = None
+    if "bop" in metric_sets:  # read before the model runs: a dataset BOP cannot score fails now
+        from ..metrics import load_bop_images
+
+        bop_images = load_bop_images(dataset, targets_file=args.targets_file)[: len(evaluated)]
     result = evaluate(
         model,
         evaluated,
@@ -109,11 +114,11 @@ def run(args: argparse.Namespace) -> int:
     )
 
     bop_scores = None
-    if "bop" in metric_sets:
-        from ..metrics import BopScorer, load_bop_images
+    if bop_images is not None:
+        from ..metrics import BopScorer
 
-        images = load_bop_images(dataset, targets_file=args.targets_file)[: len(evaluated)]
-        bop_scores = BopScorer(eval_models or dataset.models, models_name=eval_models_name).score(images, result.bop_results)
+        scorer = BopScorer(eval_models or dataset.models, models_name=eval_models_name)
+        bop_scores = scorer.score(bop_images, result.bop_results)
 
     out.mkdir(parents=True, exist_ok=True)
     dataset_name = Path(args.data).resolve().name

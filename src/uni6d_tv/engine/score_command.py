@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from .cli_common import add_command_parser, output_folder
+from .cli_common import add_command_parser, output_folder, positive_int
 
 __all__ = ["add_parser", "run"]
 
@@ -43,6 +43,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="model folder inside --data; default: models_eval when present, else models")  # fmt: skip
     parser.add_argument("--errors", default="vsd,mssd,mspd",
                         help="comma-separated pose errors to score (default vsd,mssd,mspd)")  # fmt: skip
+    parser.add_argument("--workers", type=positive_int, default=1,
+                        help="processes computing the errors (default 1; each starts in a few seconds)")  # fmt: skip
     parser.add_argument("--out", metavar="DIR", help="also write bop_scores.csv and bop_scores.json here")
     parser.set_defaults(func=run)
     return parser
@@ -60,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         args.data, args.split, targets_file=args.targets_file, models_dir=args.models_dir
     )
     scorer = BopScorer(models, errors=errors, models_name=models_name)
-    scores = scorer.score(images, estimates)
+    scores = scorer.score(images, estimates, workers=args.workers)
     seconds = time.perf_counter() - started
     print(scores.to_text(), end="")
     print(f"{len(estimates)} estimates on {len(images)} images scored in {seconds:.1f} s")

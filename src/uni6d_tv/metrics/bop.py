@@ -28,7 +28,10 @@ method's BOP results CSV) against the ground truth of a split (:class:`BopImage`
 * the **targets**: ``test_targets_bop19.json`` when given (``inst_count`` instances of each
   listed object per image); a ground-truth instance is a target only if it is at least
   ``visib_gt_min = 0.1`` visible (``visib_fract`` of ``scene_gt_info.json``, the BOP 2019
-  rule); without a targets file every instance at least that visible is one;
+  rule, the toolkit's ``visib_gt_min = 0.1``); without a targets file every instance at
+  least that visible is one. (Since 2024 the toolkit's default instead takes the
+  ``inst_count`` most visible instances of each listed object; for the official target lists,
+  made with the 10 % rule, both give the same instances.)
 * per image and object, only the ``inst_count`` best-scoring estimates are evaluated (BOP's
   ``n_top = -1``); estimates of objects that are not targets of the image are ignored;
 * the **matching**, for every threshold: estimates in decreasing score each take the
@@ -36,7 +39,10 @@ method's BOP results CSV) against the ground truth of a split (:class:`BopImage`
   threshold; the recall is the number of matched targets over the number of targets.
 
 Where the definitions leave a choice open, the BOP toolkit's (github.com/thodan/bop_toolkit,
-``scripts/eval_bop19_pose.py``) is taken and said so where it is made.
+``scripts/eval_bop19_pose.py``) is taken and said so where it is made. One difference
+remains by construction: VSD's depth images come from this package's ray caster (a ray
+through each pixel centre), not the toolkit's OpenGL rasteriser, so a silhouette's edge pixels
+can differ; given the same rendered depth, the errors agree with the toolkit's.
 
 Convention: metres and radians inside, as everywhere in uni6d_tv (BOP files are millimetres,
 converted at load); ``x_cam = R x_obj + t``; pixel ``(u, v) = (column, row)`` with integer
@@ -272,7 +278,9 @@ def mspd_error(
     Definition (BOP 2019 challenge page; Hodaň et al. 2020, eq. 3):
     ``min_S max_x ||proj(K, R x + t) - proj(K, R* (S_R x + S_t) + t*)||`` over the model
     points and the symmetry transformations. The BOP thresholds are pixels of a 640 px wide
-    image: :class:`BopScorer` multiplies the error by ``640 / width`` before comparing.
+    image: :class:`BopScorer` multiplies the error by ``640 / width`` before comparing. A
+    point behind the camera, which has no image, is projected with its depth clamped to
+    ``1e-9`` m (:func:`uni6d_tv.geometry.project`), where the toolkit divides by the depth as is.
 
     Args:
         R_pred, t_pred, R_gt, t_gt (Tensor): paired poses, see :func:`mssd_error`.
@@ -379,6 +387,8 @@ def vsd_error(
     ``V = (D > 0 and (D - D_I <= delta or D_I missing)) or (V* and D > 0)``; then
     ``e = 1 - |{p in V and V*: |D(p) - D*(p)| < tau}| / |V or V*|``, and 1 when the union is
     empty. Rendering uses the package's ray caster (:class:`uni6d_tv.synth.RaycastRenderer`).
+    The ray lengths come from ``K^-1`` exactly (a skewed ``K`` included; the toolkit ignores
+    the skew, which BOP cameras do not have).
     This function scores one pair; :class:`BopScorer` renders each pose once and scores all
     pairs of an image from the same renderings.
 
