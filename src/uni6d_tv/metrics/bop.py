@@ -66,7 +66,7 @@ from torch import Tensor
 from ..geometry import project, transform_points
 from .bop_results import BopResult
 from .pose_errors import DEFAULT_CHUNK_SIZE, _check_chunk_size
-from .report import write_text_atomically
+from .report import _percent, write_text_atomically
 
 __all__ = [
     "BOP_ERROR_TYPES",
@@ -229,9 +229,9 @@ def mssd_error(
 ) -> Tensor:
     """MSSD: the maximum symmetry-aware surface distance, in metres.
 
-    Definition (BOP 2019 challenge page; Hodaň et al. 2020, eq. 2):
-    ``min_S max_x ||(R x + t) - (R* (S_R x + S_t) + t*)||`` over the model points ``x``
-    (BOP: the ``models_eval`` vertices) and the symmetry transformations ``S``
+    Definition (BOP 2019 challenge page; Hodaň et al. 2020, "BOP Challenge 2020 on 6D
+    Object Localization"): ``min_S max_x ||(R x + t) - (R* (S_R x + S_t) + t*)||`` over the
+    model points ``x`` (BOP: the ``models_eval`` vertices) and the symmetry transformations ``S``
     (:func:`symmetry_transforms`). It is computed in the ground truth's frame,
     ``||R*^T (R x + t - t*) - S x||``, so the symmetric points are posed once per object.
 
@@ -275,8 +275,8 @@ def mspd_error(
 ) -> Tensor:
     """MSPD: the maximum symmetry-aware projection distance, in pixels.
 
-    Definition (BOP 2019 challenge page; Hodaň et al. 2020, eq. 3):
-    ``min_S max_x ||proj(K, R x + t) - proj(K, R* (S_R x + S_t) + t*)||`` over the model
+    Definition (BOP 2019 challenge page; Hodaň et al. 2020, "BOP Challenge 2020 on 6D
+    Object Localization"): ``min_S max_x ||proj(K, R x + t) - proj(K, R* (S_R x + S_t) + t*)||`` over the model
     points and the symmetry transformations. The BOP thresholds are pixels of a 640 px wide
     image: :class:`BopScorer` multiplies the error by ``640 / width`` before comparing. A
     point behind the camera, which has no image, is projected with its depth clamped to
@@ -380,7 +380,7 @@ def vsd_error(
     """VSD, the visible surface discrepancy of one estimate, for each misalignment tolerance.
 
     Definition (Hodaň et al., "BOP: Benchmark for 6D Object Pose Estimation", ECCV 2018,
-    eq. 1, with the "step" cost and the BOP 2019 visibility): the model is rendered at both
+    with the "step" cost and the BOP 2019 visibility): the model is rendered at both
     poses; ``D``, ``D*`` and ``D_I`` are the *distance* images (ray lengths, not depths) of
     the two renderings and of the test depth; the visible masks are
     ``V* = D* > 0 and (D* - D_I <= delta or D_I missing)`` and
@@ -413,7 +413,10 @@ def vsd_error(
     height, width = depth.shape
     view = _CropRenderer(RaycastRenderer({0: mesh}), {0: np.asarray(mesh.vertices, dtype=np.float64)})
     lengths = _ray_lengths(K, width, height)
-    crops = [view.render(0, np.asarray(R, np.float64), np.asarray(t, np.float64), K, lengths) for R, t in ((R_pred, t_pred), (R_gt, t_gt))]
+    crops = [
+        view.render(0, np.asarray(R, np.float64), np.asarray(t, np.float64), K, lengths)
+        for R, t in ((R_pred, t_pred), (R_gt, t_gt))
+    ]
     return _vsd_from_crops(depth * lengths, crops[0], crops[1], delta, np.asarray(taus, dtype=np.float64) * diameter)
 
 
@@ -429,7 +432,10 @@ class _CropRenderer:
         self.renderer = renderer
         self.vertices = vertices
 
-    def render(self, obj_id: int, R: np.ndarray, t: np.ndarray, K: np.ndarray, ray_lengths: np.ndarray) -> Optional[_DistanceCrop]:
+    def render(
+        self, obj_id: int, R: np.ndarray, t: np.ndarray, K: np.ndarray, ray_lengths: np.ndarray
+    ) -> Optional[_DistanceCrop]:
+        """The distance crop of the object at ``(R, t)``; ``None`` when no pixel can see it."""
         height, width = ray_lengths.shape
         camera = self.vertices[obj_id] @ R.T + t
         in_front = camera[:, 2] > 0
@@ -732,10 +738,6 @@ class BopScores:
         return self.to_text()
 
 
-def _percent(value: float) -> str:
-    return "-" if math.isnan(value) else f"{100 * value:.2f}"
-
-
 @dataclass
 class _Group:
     """The evaluated estimates of one object in one image and their errors to its instances."""
@@ -916,7 +918,9 @@ class BopScorer:
                     gt = int(rows[g])
                     if gt not in gt_crops:
                         gt_crops[gt] = self._view.render(obj_id, image.rotations[gt], t_g, image.K, ray_lengths)
-                    vsd[e, g] = _vsd_from_crops(test_distance, estimate_crops[e], gt_crops[gt], self.vsd_delta, self.vsd_taus * diameter)
+                    vsd[e, g] = _vsd_from_crops(
+                        test_distance, estimate_crops[e], gt_crops[gt], self.vsd_delta, self.vsd_taus * diameter
+                    )
                 group.errors["vsd"] = vsd
         return groups
 
@@ -998,7 +1002,12 @@ class BopScorer:
             return BopObjectScores(name, obj_id, count, values["vsd"], values["mssd"], values["mspd"], mean)
 
         per_object = tuple(
-            row(self.names.get(obj_id, f"obj_{obj_id:06d}"), obj_id, targets[obj_id], {e: object_ar[e][obj_id] for e in self.errors})
+            row(
+                self.names.get(obj_id, f"obj_{obj_id:06d}"),
+                obj_id,
+                targets[obj_id],
+                {e: object_ar[e][obj_id] for e in self.errors},
+            )
             for obj_id in obj_ids
         )
         overall = row("all (pooled)", None, sum(targets.values()), {e: float(np.mean(recalls[e])) for e in self.errors})
