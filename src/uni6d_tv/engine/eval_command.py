@@ -154,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     if {"ycbv", "linemod"} & set(metric_sets):
         print(result.report.to_text(metric_sets), end="")
     if bop_scores is not None:
-        print(bop_scores.to_text(), end="")
+        print(f"\n{bop_scores.to_text()}")
     for iou_type, stats in result.coco.items():
         print(f"COCO {iou_type:<4} " + "  ".join(f"{k} {100 * stats[k]:.1f}" for k in COCO_STAT_NAMES[:3]))
     print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 from .cli_common import add_command_parser, output_folder, positive_int
 
@@ -71,5 +70,5 @@ def run(args: argparse.Namespace) -> int:
         scores.to_csv(out / "bop_scores.csv")
         summary = {"results": str(args.results), "data": str(args.data), "split": args.split, **scores.as_json()}
         (out / "bop_scores.json").write_text(json.dumps(summary, indent=2) + "\n")
-        print(f"  scores: {out / 'bop_scores.csv'}, {Path(out) / 'bop_scores.json'}")
+        print(f"  scores: {out / 'bop_scores.csv'}, {out / 'bop_scores.json'}")
     return 0
