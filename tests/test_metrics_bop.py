@@ -310,3 +310,26 @@ def test_uni6d_eval_refuses_unknown_metric_sets_before_loading_anything(synth_te
     with pytest.raises(SystemExit) as excinfo:
         main(argv + extra)
     assert excinfo.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_models_eval_and_the_test_targets_are_used_when_the_dataset_has_them(synth_test_split, tmp_path):
+    import argparse
+    import shutil
+
+    from uni6d_tv.datasets import BOPDataset
+    from uni6d_tv.engine.eval_command import _evaluation_models
+    from uni6d_tv.metrics import open_bop_split
+
+    root = tmp_path / "with_eval"
+    shutil.copytree(synth_test_split, root)
+    shutil.copytree(root / "models", root / "models_eval")
+    images, _, _ = open_bop_split(root, "test")
+    first = images[0]
+    targets = [{"scene_id": first.scene_id, "im_id": first.im_id, "obj_id": int(first.obj_ids[0]), "inst_count": 1}]
+    (root / "test_targets_bop19.json").write_text(json.dumps(targets))
+    images, models, models_name = open_bop_split(root, "test")
+    assert models_name == "models_eval" and len(images) == 1 and images[0].targets == {int(first.obj_ids[0]): 1}
+    assert open_bop_split(root, "test", targets_file=None, models_dir="models")[2] == "models"
+    args = argparse.Namespace(dataset_format="bop", eval_models="auto", data=str(root), models_dir="models")
+    eval_models, name = _evaluation_models(args, BOPDataset(root, "test"))
+    assert name == "models_eval" and sorted(eval_models) == sorted(models)
