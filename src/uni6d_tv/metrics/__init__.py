@@ -1,7 +1,7 @@
 """Evaluation of 6D pose estimates: pose errors, the YCB-Video and LineMOD scores, COCO mAP, BOP export.
 
 * :mod:`~uni6d_tv.metrics.pose_errors` - ADD, ADD-S (exact nearest neighbours, chunked torch),
-  ADD(S), translation error; batched and device-agnostic.
+  ADD(S), translation and rotation errors; batched and device-agnostic.
 * :mod:`~uni6d_tv.metrics.auc` - the YCB-Video toolbox's AUC (``VOCap``) and accuracies below a
   threshold (ADD-S < 2 cm, ADD(-S) < 0.1 d).
 * :class:`PoseEvaluator` - accumulates model outputs against targets and computes the
