@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import os
 import tempfile
-from typing import Tuple
+from pathlib import Path
+from typing import Tuple, Union
 
-__all__ = ["mkstemp_like_open"]
+__all__ = ["mkstemp_like_open", "write_text_atomically"]
 
 
 def _umask() -> int:
@@ -34,3 +35,34 @@ def mkstemp_like_open(*, dir: os.PathLike, prefix: str, suffix: str) -> Tuple[in
         os.unlink(name)
         raise
     return descriptor, name
+
+
+def write_text_atomically(path: Union[str, os.PathLike], text: str, *, what: str = "file") -> Path:
+    """Write ``text`` to ``path`` through a temporary file renamed into place.
+
+    A reader never sees half a file, and an interrupted write leaves the old file as it was.
+
+    Args:
+        path (str or PathLike): the file to write.
+        text (str): its whole content (written with ``newline=""``: line ends as given).
+        what (str): what the file is, for the error message.
+
+    Returns:
+        Path: ``path``.
+
+    Raises:
+        FileNotFoundError: the parent folder does not exist.
+    """
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"cannot write the {what} {path}: folder {path.parent} does not exist")
+    descriptor, temporary = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "w", newline="") as handle:
+            handle.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+        raise
+    return path

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from .._temporary_files import mkstemp_like_open
+from .._temporary_files import write_text_atomically
 from ..frame import encode_rgbd
 from ..geometry import check_intrinsics, rotation_matrix_to_quaternion
 from ..tv_tensors import RGBDFrame
@@ -204,18 +204,6 @@ def detection_records(
     return records
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_predictions(
     records: Sequence[Mapping[str, Any]], path: Union[str, os.PathLike], *, format: str = "json"
 ) -> Path:
@@ -223,7 +211,7 @@ def write_predictions(
     path = Path(path)
     if format == "json":
         # one detection a line: readable, and diff-friendly
-        _atomic_write_text(path, "[\n" + ",\n".join(json.dumps(r) for r in records) + ("\n" if records else "") + "]\n")
+        write_text_atomically(path, "[\n" + ",\n".join(json.dumps(r) for r in records) + ("\n" if records else "") + "]\n")
     elif format == "csv":
         buffer = io.StringIO()
         writer = csv.writer(buffer, lineterminator="\n")
@@ -234,7 +222,7 @@ def write_predictions(
                 [r["image"], r["label"], r["class"], "" if r["obj_id"] is None else r["obj_id"], repr(r["score"])]
                 + [repr(x) for x in (*r["box"], *R, *r["t"], *r["quaternion"])]
             )
-        _atomic_write_text(path, buffer.getvalue())
+        write_text_atomically(path, buffer.getvalue())
     else:
         raise ValueError(f"format must be 'json' or 'csv', got {format!r}")
     return path

@@ -22,7 +22,7 @@ from typing import Dict, Iterable, List, Mapping, Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from .._temporary_files import mkstemp_like_open
+from .._temporary_files import write_text_atomically
 
 __all__ = [
     "BOP_RESULTS_HEADER",
@@ -198,17 +198,7 @@ def write_bop_results(path: Union[str, os.PathLike], results: Iterable[BopResult
             f"{result.scene_id},{result.im_id},{result.obj_id},{result.score!r},"
             f"{_numbers(result.R)},{_numbers(result.t * 1000.0)},{result.time!r}"
         )
-    if not path.parent.is_dir():
-        raise FileNotFoundError(f"cannot write BOP results {path}: folder {path.parent} does not exist")
-    descriptor, temporary = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w") as handle:
-            handle.write("\n".join(lines) + "\n")
-        os.replace(temporary, path)
-    except BaseException:
-        os.unlink(temporary)
-        raise
-    return path
+    return write_text_atomically(path, "\n".join(lines) + "\n", what="BOP results")
 
 
 def read_bop_results(path: Union[str, os.PathLike]) -> List[BopResult]:
