@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "uni6d_tv.engine.train_command",
     "uni6d_tv.engine.eval_command",
     "uni6d_tv.engine.predict_command",
+    "uni6d_tv.engine.export_command",
     "uni6d_tv.demo",
 )
 

@@ -151,7 +151,7 @@ def _gather_matched(targets: List[Dict[str, Tensor]], matched_idxs: List[Tensor]
 
 def _select_class(per_class: Tensor, labels: Tensor) -> Tensor:
     """The prediction of each RoI's own class: ``[K, num_classes, ...]`` -> ``[K, ...]``."""
-    return per_class[torch.arange(labels.numel(), device=labels.device), labels]
+    return per_class[torch.arange(labels.shape[0], device=labels.device), labels]
 
 
 class _RoIs(NamedTuple):
@@ -435,7 +435,7 @@ class Uni6DRoIHeads(RoIHeads):
             )
             return {"loss_rt": loss}
         quaternions = torch.where(quaternions[:, :1] < 0, -quaternions, quaternions)
-        per_image = [len(b) for b in rois.boxes]
+        per_image = [b.shape[0] for b in rois.boxes]
         outputs = {"rotations": rotations, "translations": translations, "quaternions": quaternions}
         for key, value in outputs.items():
             for r, v in zip(result, value.float().split(per_image)):
@@ -459,7 +459,7 @@ class Uni6DRoIHeads(RoIHeads):
             gt_coords = [t["obj_coords"] for t in targets]
             gt_masks = [t["masks"] for t in targets]
             return {"loss_abc": loss_abc(coords, rois.boxes, gt_coords, gt_masks, rois.matched_idxs)}
-        for r, c in zip(result, coords.float().split([len(b) for b in rois.boxes])):
+        for r, c in zip(result, coords.float().split([b.shape[0] for b in rois.boxes])):
             r["obj_coords"] = c
         return {}
 

@@ -9,6 +9,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
+import torchvision
 from torch import Tensor
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
@@ -82,10 +83,12 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         if not image.is_floating_point():
             raise TypeError(f"Expected input frames of floating type (encode_rgbd's float32), got {image.dtype}")
         network = network_input(image, self.channels)
-        scaled = network[: self._num_scaled]
-        mean = torch.as_tensor(self.image_mean[: self._num_scaled], dtype=network.dtype, device=network.device)
-        std = torch.as_tensor(self.image_std[: self._num_scaled], dtype=network.dtype, device=network.device)
-        scaled.sub_(mean[:, None, None]).div_(std[:, None, None])  # network is a fresh tensor
+        scaled = slice(0, self._num_scaled)
+        mean = torch.as_tensor(self.image_mean[scaled], dtype=network.dtype, device=network.device)
+        std = torch.as_tensor(self.image_std[scaled], dtype=network.dtype, device=network.device)
+        # an assignment to the slice of the fresh tensor, not in-place arithmetic on a view:
+        # ONNX export records the assignment and would drop the view's sub_().div_()
+        network[scaled] = (network[scaled] - mean[:, None, None]) / std[:, None, None]
         return network
 
     def resize(
@@ -115,7 +118,9 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         # torchvision picks the size, resizes RGB bilinear and resizes boxes and masks
         rgb, target = super().resize(image[_RGB], target)
         size = rgb.shape[-2:]
-        if size == image.shape[-2:]:
+        # the shortcut is for eager mode only: a trace would freeze the comparison of its
+        # example's sizes, and nearest resizing to the same size is an exact copy anyway
+        if not torchvision._is_tracing() and size == image.shape[-2:]:
             return torch.cat((rgb, image[_RGB.stop :])), target
         values = F.interpolate(image[None, _RGB.stop :], size=size, mode="nearest")[0]
         if target is not None and "obj_coords" in target:

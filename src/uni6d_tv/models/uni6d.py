@@ -3,6 +3,7 @@
 # no ``from __future__ import annotations``: torchvision.models.get_model_weights reads the
 # builders' ``weights`` annotation as a live class
 
+import json
 import math
 import os
 import warnings
@@ -415,12 +416,22 @@ class Uni6D(MaskRCNN):
         return {name: value * weight_of.get(name, 1.0) for name, value in losses.items()}
 
     # --- checkpoints -------------------------------------------------------------------------
-    def get_extra_state(self) -> Dict[str, Any]:
-        return {"channels": self.channels.to_dict()}
+    def get_extra_state(self) -> Tensor:
+        """The channel config, as the UTF-8 bytes of its JSON in a ``uint8`` tensor.
+
+        A tensor rather than a dict: ``torch.jit.trace`` and ``torch.onnx.export`` require
+        every state-dict entry to be a tensor.
+        """
+        encoded = json.dumps(self.channels.to_dict(), sort_keys=True).encode("utf-8")
+        return torch.tensor(list(encoded), dtype=torch.uint8)
 
     def set_extra_state(self, state: Any) -> None:
         try:
-            saved = ChannelConfig.from_dict(dict(state["channels"]))
+            if isinstance(state, Tensor):
+                state = json.loads(bytes(state.tolist()).decode("utf-8"))
+            else:  # 0.2.0 checkpoints: {"channels": {...}}
+                state = state["channels"]
+            saved = ChannelConfig.from_dict(dict(state))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"the checkpoint's Uni6D extra state is not a channel config: {state!r}") from exc
         if saved != self.channels:

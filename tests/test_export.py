@@ -1,0 +1,175 @@
+"""Export: a trace that holds at any frame size, ONNX matching eager, torch.compile, the state dict.
+
+The models are test_model's small ResNet-18 Uni6D at 64x80 (``min_size=64``): a frame of
+another size is resized inside the graph, and a score threshold between the frames' scores
+gives them different detection counts.
+"""
+
+import io
+import json
+import warnings
+
+import pytest
+import torch
+
+from test_model import SCENE_A, SCENE_B, render_scene, small_model
+from uni6d_tv.export import DETECTION_OUTPUTS, TensorOutputs
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """A frame at the exported 64x80 and one at 96x112, which the model resizes to 64x75."""
+    exported = render_scene(SCENE_A)[0].as_subclass(torch.Tensor)
+    other = render_scene(SCENE_B, height=96, width=112, focal=150.0)[0].as_subclass(torch.Tensor)
+    return exported, other
+
+
+def _scores(model, frame):
+    with torch.no_grad():
+        return model([frame])[0]["scores"]
+
+
+@pytest.fixture(scope="module")
+def model(frames):
+    """An eval model whose score threshold keeps a different number of detections per frame."""
+    model = small_model(box_score_thresh=0.0).eval()
+    exported, other = (_scores(model, f) for f in frames)
+    for count in range(1, len(other) - 1):
+        # halfway between two scores of the other frame, far from both in float32 terms
+        threshold = (other[count - 1] + other[count]).item() / 2
+        gaps = torch.cat((exported, other)).sub(threshold).abs().min().item()
+        kept = int((exported > threshold).sum())
+        if kept not in (0, count, len(exported)) and gaps > 1e-4:
+            model.roi_heads.score_thresh = threshold
+            return model
+    pytest.fail("no score threshold gives the two frames different detection counts")
+
+
+def _counts(model, frames):
+    return [_scores(model, f).shape[0] for f in frames]
+
+
+def _assert_outputs_close(got, expected, names):
+    assert len(got) == len(expected) == len(names)
+    for name, g, e in zip(names, got, expected):
+        g = torch.as_tensor(g)
+        assert g.shape == e.shape, name
+        tolerance = {"boxes": 1e-3, "masks": 1e-3}.get(name, 1e-5)
+        torch.testing.assert_close(g.to(e.dtype), e, rtol=0, atol=tolerance, msg=name)
+
+
+def test_the_two_frames_have_different_detection_counts(model, frames):
+    exported, other = _counts(model, frames)
+    assert 0 < exported and 0 < other and exported != other
+
+
+def test_trace_holds_at_another_size(model, frames):
+    exported, other = frames
+    wrapper = TensorOutputs(model).eval()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        traced = torch.jit.trace(wrapper, (exported,), check_trace=False)
+        for frame in (exported, other):
+            _assert_outputs_close(traced(frame), wrapper(frame), wrapper.output_names)
+
+
+def test_onnxruntime_matches_eager_at_another_size(model, frames, tmp_path):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from uni6d_tv.export import compare_onnx, export_onnx
+
+    path = export_onnx(model, tmp_path / "uni6d.onnx", example_frame=frames[0])
+    for frame in frames:
+        differences = compare_onnx(path, model, frame)
+        assert set(differences) == set(DETECTION_OUTPUTS)
+        assert differences["boxes"] < 1e-3 and differences["masks"] < 1e-3, differences
+        assert max(differences[k] for k in ("scores", "rotations", "translations", "quaternions")) < 1e-5
+        assert differences["labels"] == 0
+
+
+def test_obj_coords_are_an_output_when_the_model_returns_them(model, frames):
+    model.return_obj_coords = True
+    try:
+        wrapper = TensorOutputs(model).eval()
+        assert wrapper.output_names == DETECTION_OUTPUTS + ("obj_coords",)
+        with torch.no_grad():
+            outputs = dict(zip(wrapper.output_names, wrapper(frames[1])))
+        assert outputs["obj_coords"].shape[:2] == (outputs["boxes"].shape[0], 3)
+    finally:
+        model.return_obj_coords = False
+
+
+def test_state_dict_holds_only_tensors():
+    """torch.jit.trace and torch.onnx.export refuse any other state-dict entry."""
+    model = small_model()
+    state = model.state_dict()
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+    saved = json.loads(bytes(state["_extra_state"].tolist()).decode("utf-8"))
+    assert saved == model.channels.to_dict() | {"reference_size": list(model.channels.reference_size)}
+
+
+def test_loads_the_dict_extra_state_of_0_2_0_checkpoints():
+    model = small_model()
+    buffer = io.BytesIO()
+    state = model.state_dict()
+    state["_extra_state"] = {"channels": model.channels.to_dict()}  # how 0.2.0 saved it
+    torch.save(state, buffer)
+    buffer.seek(0)
+    other = small_model(seed=1)
+    other.load_state_dict(torch.load(buffer, weights_only=True))
+    torch.testing.assert_close(other.state_dict()["backbone.body.conv1.weight"], state["backbone.body.conv1.weight"])
+    state["_extra_state"] = {"channels": dict(model.channels.to_dict(), pe_dim=4)}
+    with pytest.raises(ValueError, match="ChannelConfig"):
+        small_model().load_state_dict(state)
+
+
+def test_compiled_transform_and_roi_heads_match_eager(frames):
+    """torch.compile captures Uni6D's own modules, the transform and the RoI heads.
+
+    TorchDynamo's capture with the eager backend: compiling the whole model costs minutes of
+    CPU (BENCHMARKS.md), and the rest of it is torchvision's Mask R-CNN, which compiles.
+    """
+    torch._dynamo.reset()
+    model = small_model().eval()
+    transform = torch.compile(model.transform, backend="eager")
+    roi_heads = torch.compile(model.roi_heads, backend="eager")
+    with torch.no_grad():
+        batch, _ = model.transform([frames[1]])
+        features = model.backbone(batch.tensors)
+        proposals, _ = model.rpn(batch, features)
+        expected, _ = model.roi_heads(features, proposals, batch.image_sizes, network_input=batch.tensors)
+        compiled_batch, _ = transform([frames[1]])
+        got, _ = roi_heads(features, proposals, batch.image_sizes, network_input=batch.tensors)
+    torch.testing.assert_close(compiled_batch.tensors, batch.tensors, rtol=0, atol=0)
+    assert len(got) == 1 and got[0].keys() == expected[0].keys()
+    for key in expected[0]:
+        torch.testing.assert_close(got[0][key], expected[0][key], rtol=0, atol=1e-6, msg=key)
+
+
+def test_export_command_writes_a_checked_onnx_file(tmp_path, capsys):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from conftest import FEW_PROPOSALS
+    from uni6d_tv.cli import main
+    from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, save_checkpoint
+
+    spec = ModelSpec(
+        "uni6d_resnet18_fpn",
+        {"num_classes": 3, "weights_backbone": None, "min_size": 48, "max_size": 64, "channels": "rgbd+uv+pe",
+         "object_points": torch.rand(3, 8, 3) * 0.05, "num_model_points": 8, "representation_size": 32,
+         "mask_head_layers": [8], "box_score_thresh": 0.0, "box_detections_per_img": 4, **FEW_PROPOSALS},
+    )  # fmt: skip
+    torch.manual_seed(0)
+    save_checkpoint({"format": CHECKPOINT_FORMAT, "model_spec": spec.to_dict(), "model": spec.build().state_dict()},
+                    tmp_path / "last.pt")  # fmt: skip
+    out = tmp_path / "uni6d.onnx"
+    status = main(["export", "--checkpoint", str(tmp_path / "last.pt"), "--format", "onnx", "--out", str(out),
+                   "--size", "48", "64"])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert status == 0, printed
+    assert out.is_file()
+    assert "traced at 48x64" in printed and "synthetic frame (36x48)" in printed
+    largest = float(printed.split("largest difference: ")[1].split()[0])
+    assert 0 <= largest < 1e-2
+    for name in DETECTION_OUTPUTS:
+        assert f"    {name} " in printed
