@@ -227,7 +227,7 @@ def test_tiny_demo_end_to_end(tmp_path):
 def test_idle_cores_leaves_the_busy_cores_alone(monkeypatch, busy, cores, expected):
     monkeypatch.setattr(demo, "_busy_cores", lambda seconds: busy)
     monkeypatch.setattr(demo.os, "cpu_count", lambda: cores)
-    monkeypatch.setattr(demo.torch, "get_num_threads", lambda: cores)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: cores)  # demo imports torch where it runs
     assert demo.idle_cores() == expected
 
 

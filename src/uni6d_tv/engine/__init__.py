@@ -20,22 +20,27 @@ Example::
     print(evaluate(model, BOPDataset("data/synth", "test")).report)
 """
 
-from .checkpoint import (
-    CHECKPOINT_FORMAT,
-    ModelSpec,
-    build_model,
-    check_writable_dir,
-    load_checkpoint,
-    load_model,
-    save_checkpoint,
-)
-from .config import TrainConfig
-from .data import GroupedBatchSampler, SeededDataset, collate_fn
-from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
-from .overlay import box_corners, draw_frame_poses, draw_poses, intrinsics_from_frame, save_png
-from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
-from .schedule import build_lr_scheduler, rt_weight_at
-from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
+from typing import TYPE_CHECKING
+
+from .. import _lazy
+
+if TYPE_CHECKING:
+    from .checkpoint import (
+        CHECKPOINT_FORMAT,
+        ModelSpec,
+        build_model,
+        check_writable_dir,
+        load_checkpoint,
+        load_model,
+        save_checkpoint,
+    )
+    from .config import TrainConfig
+    from .data import GroupedBatchSampler, SeededDataset, collate_fn
+    from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
+    from .overlay import box_corners, draw_frame_poses, draw_poses, intrinsics_from_frame, save_png
+    from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
+    from .schedule import build_lr_scheduler, rt_weight_at
+    from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
 
 __all__ = [
     "TrainConfig",
@@ -71,3 +76,5 @@ __all__ = [
     "intrinsics_from_frame",
     "save_png",
 ]
+
+_lazy.install(__name__)

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional
+from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional
 
-import torch
-
-from .checkpoint import check_writable_dir
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "DATASET_FORMATS",
@@ -136,6 +135,8 @@ def labels_of(dataset) -> Dict[str, Any]:
 
 def output_folder(path: str, *, what: str = "output folder") -> Path:
     """Check (creating nothing) that ``path`` can be written; a user-facing ValueError if not."""
+    from .checkpoint import check_writable_dir
+
     try:
         return check_writable_dir(path, what=what)
     except (PermissionError, NotADirectoryError) as exc:
@@ -144,6 +145,8 @@ def output_folder(path: str, *, what: str = "output folder") -> Path:
 
 def resolve_device(name: str) -> torch.device:
     """``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``."""
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(name)

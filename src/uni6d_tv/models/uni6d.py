@@ -476,8 +476,9 @@ class _Uni6DWeights(WeightsEnum):
     def verify(cls, obj: Any) -> Any:
         if obj is not None and len(cls) == 0:
             raise ValueError(
-                f"no trained {cls.__name__} are published yet; pass weights=None and train, or load your own "
-                "checkpoint with model.load_state_dict(torch.load(path, weights_only=True))"
+                f"no trained {cls.__name__} are published yet; pass weights=None and train, or load a checkpoint "
+                "of `uni6d train` with `model, spec, checkpoint = uni6d_tv.load_model(path)` (it rebuilds the "
+                "model too; the weights sit under checkpoint['model'])"
             )
         return super().verify(obj)
 

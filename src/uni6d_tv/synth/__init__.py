@@ -13,13 +13,18 @@ row)`` with integer pixel centres (see :mod:`uni6d_tv.geometry`). The files writ
 BOP's conventions (millimetres, ``depth * depth_scale`` = mm).
 """
 
-from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE
-from .compose import ImageSynthesizer, SyntheticImage
-from .generate import generate_dataset
-from .objects import ObjectModel, default_objects, load_models_dir, procedural_objects, ycb_objects
-from .renderer import RaycastRenderer, RenderResult, has_embree, pixel_rays
-from .scene import Scene, SceneConfig
-from .shading import Appearance, DepthNoise
+from typing import TYPE_CHECKING
+
+from .. import _lazy
+
+if TYPE_CHECKING:
+    from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE
+    from .compose import ImageSynthesizer, SyntheticImage
+    from .generate import generate_dataset
+    from .objects import ObjectModel, default_objects, load_models_dir, procedural_objects, ycb_objects
+    from .renderer import RaycastRenderer, RenderResult, has_embree, pixel_rays
+    from .scene import Scene, SceneConfig
+    from .shading import Appearance, DepthNoise
 
 __all__ = [
     "RaycastRenderer",
@@ -41,3 +46,5 @@ __all__ = [
     "DEFAULT_SPLIT",
     "DEPTH_SCALE",
 ]
+
+_lazy.install(__name__)

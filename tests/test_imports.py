@@ -1,0 +1,90 @@
+"""What importing the package and building the ``uni6d`` parser load, and the registrations.
+
+Each check runs in a fresh interpreter: this test process has torch and the package loaded.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+HEAVY = ("torch", "torchvision", "numpy", "cv2", "trimesh", "scipy", "pycocotools")
+LIBRARY = ("uni6d_tv.engine.train", "uni6d_tv.datasets", "uni6d_tv.metrics", "uni6d_tv.synth.renderer")
+
+
+def _run(code: str) -> dict:
+    """Run ``code`` in a fresh interpreter with this checkout's sources; it prints one JSON value."""
+    result = subprocess.run(
+        [sys.executable, "-c", "import json, sys\n" + code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "PYTHONPATH": str(SRC)},
+        timeout=300,
+    )
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _loaded(names):
+    return f"[m for m in {list(names)!r} if m in sys.modules]"
+
+
+def test_the_uni6d_parser_loads_no_heavy_dependency():
+    loaded = _run(f"import uni6d_tv.cli\nuni6d_tv.cli.build_parser()\nprint(json.dumps({_loaded(HEAVY + LIBRARY)}))")
+    assert loaded == []
+
+
+def test_import_uni6d_tv_loads_nothing_heavy():
+    loaded = _run(f"import uni6d_tv\nprint(json.dumps({_loaded(HEAVY + LIBRARY)}))")
+    assert loaded == []
+
+
+@pytest.mark.parametrize(
+    "code",
+    [
+        "import uni6d_tv\nimport torchvision",  # torchvision imported after the package
+        "import torchvision\nimport uni6d_tv",  # and before it
+        "import uni6d_tv\nuni6d_tv.encode_rgbd",  # imported by the package's own modules
+        "from uni6d_tv.tv_tensors import RGBDFrame",
+    ],
+    ids=["after", "before", "by-the-package", "submodule"],
+)
+def test_builders_and_kernels_register_once_torchvision_is_loaded(code):
+    """get_model finds the builders and the RGBDFrame kernels exist, but the library stays unloaded."""
+    check = (
+        "import torchvision\n"
+        "from torchvision.transforms.v2 import functional as F\n"
+        "from torchvision.transforms.v2.functional._utils import _KERNEL_REGISTRY\n"
+        "from uni6d_tv.tv_tensors import RGBDFrame\n"
+        "print(json.dumps([torchvision.models.get_model_builder('uni6d_resnet50_fpn').__module__,"
+        f" RGBDFrame in _KERNEL_REGISTRY[F.resize], {_loaded(LIBRARY)}]))"
+    )
+    assert _run(code + "\n" + check) == ["uni6d_tv.models.uni6d", True, []]
+
+
+def test_every_public_name_imports():
+    import uni6d_tv
+
+    names = _run("import uni6d_tv\nprint(json.dumps(sorted(uni6d_tv.__all__)))")
+    assert names == sorted(uni6d_tv.__all__)
+    for name in uni6d_tv.__all__:
+        assert getattr(uni6d_tv, name) is not None, name
+    assert set(uni6d_tv.__all__) <= set(dir(uni6d_tv))
+    with pytest.raises(AttributeError, match="has no attribute 'nothing'"):
+        uni6d_tv.nothing
+
+
+def test_a_name_shared_with_its_submodule_means_the_name():
+    """``uni6d_tv.engine.evaluate`` is the function, also after its module was imported first;
+    ``uni6d_tv.transforms`` is the package, though it holds a ``transforms`` module."""
+    kinds = _run(
+        "import uni6d_tv.engine.evaluate, uni6d_tv.engine.predict\n"
+        "import uni6d_tv.transforms as T\n"
+        "from uni6d_tv.engine import checkpoint, evaluate, predict\n"
+        "print(json.dumps([type(v).__name__ for v in (evaluate, predict, checkpoint)] + [T.__name__]))"
+    )
+    assert kinds == ["function", "function", "module", "uni6d_tv.transforms"]
