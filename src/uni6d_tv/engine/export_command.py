@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .cli_common import DATASET_FORMATS, add_command_parser, output_folder, positive_int
+from .cli_common import add_command_parser, add_dataset_arguments, output_folder, positive_int
 
 __all__ = ["add_parser", "run"]
 
@@ -42,10 +42,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--opset", type=positive_int, default=17, help="ONNX opset version (default 17)")
     parser.add_argument("--atol", type=float, default=1e-2,
                         help="fail (status 1) when an output differs from eager by more (default 1e-2)")
-    data = parser.add_argument_group("the frame compared (default: a synthetic frame of another size)")
-    data.add_argument("--data", metavar="DIR", help="a BOP (or YCB-Video) dataset root: compare on its first image")
-    data.add_argument("--split", default="test", help="split / image set (default test)")
-    data.add_argument("--dataset-format", choices=DATASET_FORMATS, default="bop")
+    data = parser.add_argument_group("the frame compared: the first image of --data (default a synthetic frame)")
+    add_dataset_arguments(data, split="test", required=False)
     parser.set_defaults(func=run)
     return parser
 
@@ -78,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     output_folder(str(out.parent), what="folder of the export file (--out)")
     height, width = args.size
     if args.data is not None:
-        dataset = open_dataset(args.data, args.split, dataset_format=args.dataset_format)
+        dataset = open_dataset(args.data, args.split, dataset_format=args.dataset_format, models_dir=args.models_dir)
         check_frame, check_what = dataset[0][0], f"the first image of {args.data} {args.split}"
     else:
         check_frame = _synthetic_frame(height * 3 // 4, width * 3 // 4, seed=1)
