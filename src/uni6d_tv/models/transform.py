@@ -86,9 +86,9 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         scaled = slice(0, self._num_scaled)
         mean = torch.as_tensor(self.image_mean[scaled], dtype=network.dtype, device=network.device)
         std = torch.as_tensor(self.image_std[scaled], dtype=network.dtype, device=network.device)
-        # an assignment to the slice of the fresh tensor, not in-place arithmetic on a view:
-        # ONNX export records the assignment and would drop the view's sub_().div_()
-        network[scaled] = (network[scaled] - mean[:, None, None]) / std[:, None, None]
+        # assigned to the slice of the fresh tensor: ONNX export keeps an assignment but drops
+        # in-place arithmetic on a view (network[scaled].sub_().div_() exports unnormalised)
+        network[scaled] = network[scaled].sub(mean[:, None, None]).div_(std[:, None, None])
         return network
 
     def resize(
