@@ -207,6 +207,46 @@ def test_bad_samples_get_clear_errors(scene):
         compose(scene.frame, [scene.target])
 
 
+def _with_degenerate_first_box(target):
+    boxes = target["boxes"].as_subclass(Tensor).clone()
+    boxes[0, 2:] = boxes[0, :2]
+    return {**target, "boxes": tv_tensors.wrap(boxes, like=target["boxes"])}
+
+
+def test_stock_sanitize_keeps_every_instance_field_in_step_with_instance_fields(scene):
+    target = _with_degenerate_first_box(scene.target)
+    count = target["boxes"].shape[0]
+    assert count >= 2
+    sanitize = v2.SanitizeBoundingBoxes(labels_getter=T.instance_fields)
+    frame, out = sanitize(scene.frame, target)
+    for key in ("boxes", "masks", "labels", "rotations", "translations"):
+        assert out[key].shape[0] == count - 1, key
+    torch.testing.assert_close(out["rotations"], target["rotations"][1:])
+    torch.testing.assert_close(out["translations"], target["translations"][1:])
+    T.check_sample(frame, out)
+    T.Uni6DCompose([sanitize])  # accepted with this getter, refused without (see above)
+
+
+def test_a_transform_losing_instance_step_fails_in_the_dataset_at_once():
+    """The stock getter drops a box's label but not its pose: the loader raises, naming the fix."""
+    import numpy as np
+
+    from uni6d_tv.datasets.targets import build_sample
+
+    masks = np.zeros((2, 16, 20), dtype=bool)
+    masks[0, 2:8, 3:9] = True
+    masks[1, 10, 12] = True  # a 1x1 box, below min_size=2
+    fields = dict(masks=masks, labels=[1, 2], rotations=np.stack([np.eye(3)] * 2),
+                  translations=np.array([[0.0, 0.0, 0.5]] * 2), obj_coords=np.zeros((16, 20, 3)), image_id=0)  # fmt: skip
+    args = (np.zeros((16, 20, 3), dtype=np.uint8), np.full((16, 20), 0.5, dtype=np.float32),
+            np.array([[20.0, 0, 9.5], [0, 20.0, 7.5], [0, 0, 1]]))  # fmt: skip
+    with pytest.raises(ValueError, match=r"disagree on the number of instances.*labels_getter=uni6d_tv.transforms"):
+        build_sample(*args, transforms=v2.SanitizeBoundingBoxes(min_size=2), **fields)
+    _, target = build_sample(*args, transforms=v2.SanitizeBoundingBoxes(min_size=2, labels_getter=T.instance_fields),
+                             **fields)  # fmt: skip
+    assert target["labels"].tolist() == [1] and target["rotations"].shape == (1, 3, 3)
+
+
 # --- kernels ------------------------------------------------------------------------------------
 
 

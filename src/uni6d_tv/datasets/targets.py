@@ -27,13 +27,14 @@ spans ``[u, u + 1) x [v, v + 1)``, so a mask's box is ``[min u, min v, max u + 1
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
 from torchvision import tv_tensors
 
 from ..frame import encode_rgbd
+from ..transforms.compose import check_instance_counts
 from ..tv_tensors import ObjectCoordinates, RGBDFrame
 
 __all__ = ["build_sample", "build_target", "check_depth_units", "masks_to_boxes_xyxy"]
@@ -156,7 +157,9 @@ def build_sample(
     """The ``(frame, target)`` a loader returns for one loaded image.
 
     Fills the depth holes (``depth_fill``), encodes the frame with ``encode_rgbd``, assembles
-    the target with :func:`build_target` and applies the joint ``transforms``.
+    the target with :func:`build_target` and applies the joint ``transforms``; a target they
+    return with per-instance fields out of step (e.g. after a plain ``v2.SanitizeBoundingBoxes``)
+    raises at once.
 
     Args:
         rgb (ndarray): ``[H, W, 3]`` uint8 colour image.
@@ -175,4 +178,6 @@ def build_sample(
     target = build_target(**target_fields)
     if transforms is not None:
         frame, target = transforms(frame, target)
+        if isinstance(target, Mapping):  # a transform that lost step fails here, not in the model
+            check_instance_counts(target)
     return frame, target

@@ -12,6 +12,7 @@ from . import kernels
 from .compose import (
     SUPPORTED_TRANSFORMS,
     Uni6DCompose,
+    check_instance_counts,
     check_sample,
     check_transform_supported,
     register_supported_transform,
@@ -23,6 +24,7 @@ from .transforms import (
     RandomCropAroundObjects,
     RandomErasingRGBD,
     SanitizeInstances,
+    instance_fields,
     procedural_background,
 )
 
@@ -31,6 +33,7 @@ __all__ = [
     "SUPPORTED_TRANSFORMS",
     "Uni6DCompose",
     "check_sample",
+    "check_instance_counts",
     "check_transform_supported",
     "register_supported_transform",
     "Uni6DPresetTrain",
@@ -40,5 +43,6 @@ __all__ = [
     "RandomCropAroundObjects",
     "RandomErasingRGBD",
     "SanitizeInstances",
+    "instance_fields",
     "procedural_background",
 ]

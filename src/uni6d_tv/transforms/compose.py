@@ -25,6 +25,7 @@ from .transforms import (
     RandomCropAroundObjects,
     RandomErasingRGBD,
     SanitizeInstances,
+    instance_fields,
 )
 
 __all__ = [
@@ -32,6 +33,7 @@ __all__ = [
     "register_supported_transform",
     "check_transform_supported",
     "check_sample",
+    "check_instance_counts",
     "Uni6DCompose",
 ]
 
@@ -84,8 +86,8 @@ SUPPORTED_TRANSFORMS: Set[Type[nn.Module]] = {
 _CONTAINERS = (v2.Compose, v2.RandomApply, v2.RandomChoice, v2.RandomOrder)
 
 _HINTS = {
-    v2.SanitizeBoundingBoxes: "use uni6d_tv.transforms.SanitizeInstances, which also keeps rotations, "
-    "translations and obj_coords aligned",
+    v2.SanitizeBoundingBoxes: "give it labels_getter=uni6d_tv.transforms.instance_fields, which keeps rotations "
+    "and translations in step, or use uni6d_tv.transforms.SanitizeInstances, which also clears obj_coords",
     v2.Normalize: "the model normalises its derived channels itself (ChannelConfig.image_mean / image_std)",
     v2.Lambda: "a Lambda's effect on the frame and obj_coords cannot be checked",
     v2.ToImage: "frames are built by uni6d_tv.encode_rgbd",
@@ -121,6 +123,8 @@ def check_transform_supported(transform: Any) -> None:
             check_transform_supported(member)
         return
     if type(transform) in SUPPORTED_TRANSFORMS:
+        return
+    if type(transform) is v2.SanitizeBoundingBoxes and transform.labels_getter is instance_fields:
         return
     name = type(transform).__name__
     hint = _HINTS.get(type(transform))
@@ -178,13 +182,29 @@ def check_sample(frame: Any, target: Optional[Mapping] = None) -> None:
             sizes[key] = tuple(target[key].shape[-2:])
     if len(set(sizes.values())) > 1:
         raise ValueError(f"the sample's parts disagree on the image size (H, W): {sizes}")
+    check_instance_counts(target)
+
+
+def check_instance_counts(target: Mapping) -> None:
+    """Check that ``boxes``, ``masks`` and every :data:`INSTANCE_KEYS` field have one row per instance.
+
+    Args:
+        target (dict): a detection target.
+
+    Raises:
+        ValueError: naming each field's count, and how to sanitise boxes without losing step.
+    """
     counts = {
         key: target[key].shape[0]
         for key in ("boxes", "masks", *INSTANCE_KEYS)
         if isinstance(target.get(key), Tensor) and target[key].ndim
     }
     if len(set(counts.values())) > 1:
-        raise ValueError(f"the target's per-instance fields disagree on the number of instances: {counts}")
+        raise ValueError(
+            f"the target's per-instance fields disagree on the number of instances: {counts}. A plain "
+            "v2.SanitizeBoundingBoxes filters only boxes, masks and labels: give it "
+            "labels_getter=uni6d_tv.transforms.instance_fields, or use uni6d_tv.transforms.SanitizeInstances"
+        )
 
 
 class Uni6DCompose(v2.Compose):

@@ -32,6 +32,7 @@ __all__ = [
     "RandomBackground",
     "RandomErasingRGBD",
     "SanitizeInstances",
+    "instance_fields",
     "procedural_background",
 ]
 
@@ -256,6 +257,25 @@ def _replace_target(sample: Any, old: Mapping, new: Dict[str, Any]) -> Any:
     return type(sample)(new if item is old else item for item in sample)
 
 
+def instance_fields(sample: Any) -> Tuple[Tensor, ...]:
+    """The per-instance fields of a sample: a ``labels_getter`` for ``v2.SanitizeBoundingBoxes``.
+
+    ``v2.SanitizeBoundingBoxes(labels_getter=instance_fields)`` drops each removed box's row
+    from every :data:`INSTANCE_KEYS` field the target holds (labels, rotations, translations,
+    area, iscrowd) as well as from the boxes and masks; its default getter keeps only the labels
+    in step. :class:`SanitizeInstances` does the same and also drops instances whose mask
+    vanished and clears their object coordinates.
+
+    Args:
+        sample: ``(frame, target)`` or a target dict.
+
+    Returns:
+        tuple[Tensor, ...]: the target's fields of ``INSTANCE_KEYS``, in that order.
+    """
+    target = _find_target(sample)
+    return tuple(target[key] for key in INSTANCE_KEYS if isinstance(target.get(key), Tensor))
+
+
 class SanitizeInstances(v2.Transform):
     """Drop degenerate instances and keep every per-instance field aligned.
 
@@ -265,9 +285,9 @@ class SanitizeInstances(v2.Transform):
     ``instance_keys`` present in the target, and its mask pixels are cleared in ``obj_coords``,
     so the coordinate map never holds a point of an instance the target no longer lists.
 
-    ``v2.SanitizeBoundingBoxes`` accepts a ``labels_getter`` returning a tuple of tensors, which
-    keeps labels/rotations/translations aligned, but it cannot drop instances whose mask
-    vanished nor clear their object coordinates: use this transform for Uni6D samples.
+    ``v2.SanitizeBoundingBoxes(labels_getter=instance_fields)`` keeps labels, rotations and
+    translations aligned too, but it cannot drop instances whose mask vanished nor clear their
+    object coordinates.
 
     Args:
         min_size (float): smallest box side, pixels.
