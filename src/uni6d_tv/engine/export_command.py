@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 
 from .cli_common import add_command_parser, add_dataset_arguments, output_folder, positive_int
@@ -82,7 +83,11 @@ def run(args: argparse.Namespace) -> int:
         check_frame = _synthetic_frame(height * 3 // 4, width * 3 // 4, seed=1)
         check_what = "a synthetic frame"
     model, spec, _ = load_model(args.checkpoint, arch_prefix="uni6d")
-    export_onnx(model, out, example_frame=_synthetic_frame(height, width, seed=0), opset_version=args.opset)
+    with warnings.catch_warnings():
+        # torch's and torchvision's notes on their own tracing paths (stock Mask R-CNN prints
+        # them too); the comparison below is what checks the file
+        warnings.filterwarnings("ignore", module=r"(torch|torchvision)(\.|$)")
+        export_onnx(model, out, example_frame=_synthetic_frame(height, width, seed=0), opset_version=args.opset)
     differences = compare_onnx(out, model, check_frame)
     largest = max(differences, key=differences.get)
     frame_size = "x".join(str(s) for s in check_frame.shape[-2:])
