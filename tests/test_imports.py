@@ -69,8 +69,11 @@ def test_builders_and_kernels_register_once_torchvision_is_loaded(code):
 def test_every_public_name_imports():
     import uni6d_tv
 
-    names = _run("import uni6d_tv\nprint(json.dumps(sorted(uni6d_tv.__all__)))")
-    assert names == sorted(uni6d_tv.__all__)
+    star = _run(
+        "from uni6d_tv import *\nimport uni6d_tv\n"
+        "print(json.dumps(sorted(name for name in uni6d_tv.__all__ if name in globals())))"
+    )
+    assert star == sorted(uni6d_tv.__all__)
     for name in uni6d_tv.__all__:
         assert getattr(uni6d_tv, name) is not None, name
     assert set(uni6d_tv.__all__) <= set(dir(uni6d_tv))
