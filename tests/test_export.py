@@ -123,27 +123,18 @@ def test_loads_the_dict_extra_state_of_0_2_0_checkpoints():
         small_model().load_state_dict(state)
 
 
-def test_compiled_transform_and_roi_heads_match_eager(frames):
-    """torch.compile captures Uni6D's own modules, the transform and the RoI heads.
-
-    TorchDynamo's capture with the eager backend: compiling the whole model costs minutes of
-    CPU (BENCHMARKS.md), and the rest of it is torchvision's Mask R-CNN, which compiles.
-    """
+@pytest.mark.slow
+def test_compiled_model_matches_eager(frames):
+    """torch.compile captures the whole model (TorchDynamo, with the eager backend: inductor's
+    code generation adds minutes of CPU, see BENCHMARKS.md, and is torch's to test)."""
     torch._dynamo.reset()
     model = small_model().eval()
-    transform = torch.compile(model.transform, backend="eager")
-    roi_heads = torch.compile(model.roi_heads, backend="eager")
+    compiled = torch.compile(model, backend="eager")
     with torch.no_grad():
-        batch, _ = model.transform([frames[1]])
-        features = model.backbone(batch.tensors)
-        proposals, _ = model.rpn(batch, features)
-        expected, _ = model.roi_heads(features, proposals, batch.image_sizes, network_input=batch.tensors)
-        compiled_batch, _ = transform([frames[1]])
-        got, _ = roi_heads(features, proposals, batch.image_sizes, network_input=batch.tensors)
-    torch.testing.assert_close(compiled_batch.tensors, batch.tensors, rtol=0, atol=0)
-    assert len(got) == 1 and got[0].keys() == expected[0].keys()
-    for key in expected[0]:
-        torch.testing.assert_close(got[0][key], expected[0][key], rtol=0, atol=1e-6, msg=key)
+        expected, got = model([frames[1]])[0], compiled([frames[1]])[0]
+    assert got.keys() == expected.keys()
+    for key in expected:
+        torch.testing.assert_close(got[key], expected[key], rtol=0, atol=1e-6, msg=key)
 
 
 def test_export_command_writes_a_checked_onnx_file(tmp_path, capsys):
