@@ -18,6 +18,9 @@ Example::
     model = spec.build()
     fit(model, data, TrainConfig(epochs=40), out_dir="runs/r18", model_spec=spec)
     print(evaluate(model, BOPDataset("data/synth", "test")).report)
+
+Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
+command modules kept here import without torch.
 """
 
 from typing import TYPE_CHECKING

@@ -11,6 +11,9 @@ mesh folders), :mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras
 Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; pixel ``(u, v) = (column,
 row)`` with integer pixel centres (see :mod:`uni6d_tv.geometry`). The files written follow
 BOP's conventions (millimetres, ``depth * depth_scale`` = mm).
+
+Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
+command modules kept here import without torch.
 """
 
 from typing import TYPE_CHECKING
