@@ -18,24 +18,32 @@ Example::
     model = spec.build()
     fit(model, data, TrainConfig(epochs=40), out_dir="runs/r18", model_spec=spec)
     print(evaluate(model, BOPDataset("data/synth", "test")).report)
+
+Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
+command modules kept here import without torch.
 """
 
-from .checkpoint import (
-    CHECKPOINT_FORMAT,
-    ModelSpec,
-    build_model,
-    check_writable_dir,
-    load_checkpoint,
-    load_model,
-    save_checkpoint,
-)
-from .config import TrainConfig
-from .data import GroupedBatchSampler, SeededDataset, collate_fn
-from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
-from .overlay import box_corners, draw_frame_poses, draw_poses, intrinsics_from_frame, save_png
-from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
-from .schedule import build_lr_scheduler, rt_weight_at
-from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
+from typing import TYPE_CHECKING
+
+from .. import _lazy
+
+if TYPE_CHECKING:
+    from .checkpoint import (
+        CHECKPOINT_FORMAT,
+        ModelSpec,
+        build_model,
+        check_writable_dir,
+        load_checkpoint,
+        load_model,
+        save_checkpoint,
+    )
+    from .config import TrainConfig
+    from .data import GroupedBatchSampler, SeededDataset, collate_fn
+    from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
+    from .overlay import box_corners, draw_frame_poses, draw_poses, intrinsics_from_frame, save_png
+    from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
+    from .schedule import build_lr_scheduler, rt_weight_at
+    from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
 
 __all__ = [
     "TrainConfig",
@@ -71,3 +79,5 @@ __all__ = [
     "intrinsics_from_frame",
     "save_png",
 ]
+
+_lazy.install(__name__)

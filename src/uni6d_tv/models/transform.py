@@ -9,6 +9,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
+import torchvision
 from torch import Tensor
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
@@ -75,10 +76,12 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         """
         check_frame(image, channels=self.channels)
         network = network_input(image, self.channels)
-        scaled = network[: self._num_scaled]
-        mean = torch.as_tensor(self.image_mean[: self._num_scaled], dtype=network.dtype, device=network.device)
-        std = torch.as_tensor(self.image_std[: self._num_scaled], dtype=network.dtype, device=network.device)
-        scaled.sub_(mean[:, None, None]).div_(std[:, None, None])  # network is a fresh tensor
+        scaled = slice(0, self._num_scaled)
+        mean = torch.as_tensor(self.image_mean[scaled], dtype=network.dtype, device=network.device)
+        std = torch.as_tensor(self.image_std[scaled], dtype=network.dtype, device=network.device)
+        # assigned to the slice of the fresh tensor: ONNX export keeps an assignment but drops
+        # in-place arithmetic on a view (network[scaled].sub_().div_() exports unnormalised)
+        network[scaled] = network[scaled].sub(mean[:, None, None]).div_(std[:, None, None])
         return network
 
     def resize(
@@ -108,7 +111,9 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         # torchvision picks the size, resizes RGB bilinear and resizes boxes and masks
         rgb, target = super().resize(image[_RGB], target)
         size = rgb.shape[-2:]
-        if size == image.shape[-2:]:
+        # the shortcut is for eager mode only: a trace would freeze the comparison of its
+        # example's sizes, and nearest resizing to the same size is an exact copy anyway
+        if not torchvision._is_tracing() and size == image.shape[-2:]:
             return torch.cat((rgb, image[_RGB.stop :])), target
         values = F.interpolate(image[None, _RGB.stop :], size=size, mode="nearest")[0]
         if target is not None and "obj_coords" in target:

@@ -11,15 +11,23 @@ mesh folders), :mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras
 Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; pixel ``(u, v) = (column,
 row)`` with integer pixel centres (see :mod:`uni6d_tv.geometry`). The files written follow
 BOP's conventions (millimetres, ``depth * depth_scale`` = mm).
+
+Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
+command modules kept here import without torch.
 """
 
-from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE
-from .compose import ImageSynthesizer, SyntheticImage
-from .generate import generate_dataset
-from .objects import ObjectModel, default_objects, load_models_dir, procedural_objects, ycb_objects
-from .renderer import RaycastRenderer, RenderResult, has_embree, pixel_rays
-from .scene import Scene, SceneConfig
-from .shading import Appearance, DepthNoise
+from typing import TYPE_CHECKING
+
+from .. import _lazy
+
+if TYPE_CHECKING:
+    from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE
+    from .compose import ImageSynthesizer, SyntheticImage
+    from .generate import generate_dataset
+    from .objects import ObjectModel, default_objects, load_models_dir, procedural_objects, ycb_objects
+    from .renderer import RaycastRenderer, RenderResult, has_embree, pixel_rays
+    from .scene import Scene, SceneConfig
+    from .shading import Appearance, DepthNoise
 
 __all__ = [
     "RaycastRenderer",
@@ -41,3 +49,5 @@ __all__ = [
     "DEFAULT_SPLIT",
     "DEPTH_SCALE",
 ]
+
+_lazy.install(__name__)
