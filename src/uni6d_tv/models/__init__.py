@@ -5,6 +5,7 @@ Importing this package registers ``uni6d_resnet50_fpn`` and ``uni6d_resnet18_fpn
 """
 
 from .heads import ABCPredictor, RTPredictor
+from .position_conv import PositionCachedConv2d
 from .roi_heads import loss_abc, loss_rt, project_obj_coords_on_boxes, Uni6DRoIHeads
 from .transform import Uni6DTransform
 from .uni6d import (
@@ -26,6 +27,7 @@ __all__ = [
     "Uni6DRoIHeads",
     "RTPredictor",
     "ABCPredictor",
+    "PositionCachedConv2d",
     "loss_rt",
     "loss_abc",
     "project_obj_coords_on_boxes",

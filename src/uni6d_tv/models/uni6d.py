@@ -24,6 +24,7 @@ from torchvision.ops import misc as misc_nn_ops
 
 from ..frame import FRAME_LAYOUT, ChannelConfig
 from .heads import ABCPredictor, RTPredictor
+from .position_conv import position_channel_indices, PositionCachedConv2d
 from .roi_heads import Uni6DRoIHeads
 from .transform import Uni6DTransform
 
@@ -514,10 +515,16 @@ def _resolve_backbone_weights(weights_backbone: Any, weights_enum: type) -> Opti
     return weights_enum.verify(weights_backbone)
 
 
-def _widen_first_conv(resnet: nn.Module, in_channels: int, pretrained: bool) -> None:
-    """Give the ResNet's conv1 ``in_channels`` inputs, keeping pretrained RGB filters."""
+def _widen_first_conv(resnet: nn.Module, channels: ChannelConfig, pretrained: bool) -> None:
+    """Give the ResNet's conv1 the network's input channels, keeping pretrained RGB filters.
+
+    With UV or PE channels it is a :class:`PositionCachedConv2d` (the same parameters as
+    ``nn.Conv2d``), which adds its cached response to them at inference.
+    """
     old = resnet.conv1
-    new = nn.Conv2d(in_channels, old.out_channels, old.kernel_size, old.stride, old.padding, bias=False)
+    shape = (channels.num_channels, old.out_channels, old.kernel_size, old.stride, old.padding)
+    position = position_channel_indices(channels)
+    new = PositionCachedConv2d(*shape, bias=False, position_channels=position) if position else nn.Conv2d(*shape, bias=False)
     with torch.no_grad():
         if pretrained:
             new.weight[:, :3] = old.weight
@@ -561,7 +568,7 @@ def _uni6d_resnet_fpn(
     if weights_backbone is not None:
         resnet.load_state_dict(_cached_state_dict(weights_backbone))
     channels = _as_channel_config(kwargs.pop("channels", None))
-    _widen_first_conv(resnet, channels.num_channels, pretrained=weights_backbone is not None)
+    _widen_first_conv(resnet, channels, pretrained=weights_backbone is not None)
     backbone = _resnet_fpn_extractor(resnet, trainable_backbone_layers)
     # the extra input channels' filters are new, so conv1 trains even where torchvision freezes it
     backbone.body.conv1.requires_grad_(True)

@@ -1,0 +1,185 @@
+"""The first convolution with its response to the position-only input channels cached at inference.
+
+The UV and PE network channels are a function of the pixel's place alone as long as the frame
+is not cropped, flipped or rescaled before the model, which is the case at inference: every
+frame of one size then carries the same values there. A convolution is linear in its input,
+``conv(x) = conv_image(x_image) + conv_position(x_position)``, so the second term can be
+computed once and added. An exact comparison of the position channels with the cached input
+(a memory compare, far cheaper than the convolution) decides whether the cached term applies;
+otherwise the plain convolution runs.
+"""
+
+import threading
+from collections import OrderedDict
+from typing import Any, Dict, NamedTuple, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn, Tensor
+
+from ..frame import ChannelConfig
+
+__all__ = ["position_channel_indices", "PositionCachedConv2d"]
+
+
+def position_channel_indices(channels: ChannelConfig) -> Tuple[int, ...]:
+    """The network channels that depend only on the pixel's original position: UV and PE.
+
+    Args:
+        channels (ChannelConfig): the network input.
+
+    Returns:
+        tuple[int, ...]: their indices in ``channels.names``, ascending.
+    """
+    return tuple(i for i, name in enumerate(channels.names) if name in ("u", "v") or name.startswith("pe_"))
+
+
+def _runs(indices: Sequence[int]) -> Tuple[slice, ...]:
+    """Ascending indices as the fewest slices, so each image's channels are compared as contiguous blocks."""
+    runs, start = [], None
+    for k, index in enumerate(indices):
+        if start is None:
+            start = index
+        if k + 1 == len(indices) or indices[k + 1] != index + 1:
+            runs.append(slice(start, index + 1))
+            start = None
+    return tuple(runs)
+
+
+class _Entry(NamedTuple):
+    """One input size's cached position channels ``[P, H, W]``, the position filters they were
+    convolved with ``[O, P, k, k]``, and their response ``[1, O, H', W']`` (None until the same
+    position input comes a second time, so a stream of distinct inputs never pays for it)."""
+
+    position_input: Tensor
+    position_weight: Tensor
+    response: Optional[Tensor]
+
+
+class PositionCachedConv2d(nn.Conv2d):
+    """``nn.Conv2d`` that, at inference, adds a cached response to its position-only input channels.
+
+    In training, with autograd recording, or while tracing, scripting or compiling, it is
+    exactly ``nn.Conv2d``. Otherwise, for an input ``[B, C, H, W]`` whose position channels
+    equal (``torch.equal``, in every image of the batch) those of an earlier input of the same
+    shape, dtype, device and autocast state, and whose position filters equal those that
+    response was computed with, it convolves only the other channels and adds the cached
+    response. Any other input runs the plain convolution. The comparison of the filters (a copy
+    of ``weight[:, position_channels]`` is kept with each entry) makes any change of the weights
+    invalidate the cache, including in-place changes through ``.data`` that do not bump the
+    weight's version counter.
+
+    The parameters and the state dict are ``nn.Conv2d``'s. The cache holds at most
+    ``max_entries`` input sizes (least recently used dropped) and is guarded by a lock, so one
+    eval model serves several threads.
+
+    Args:
+        in_channels, out_channels, kernel_size, stride, padding, dilation, bias: as
+            ``nn.Conv2d`` (``groups`` 1 and ``padding_mode`` ``"zeros"``: the split is exact
+            only for a convolution that is linear in each input channel separately).
+        position_channels (sequence of int): the input channels that depend only on the pixel's
+            position (see :func:`position_channel_indices`).
+        max_entries (int): input sizes kept.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: Any,
+        stride: Any = 1,
+        padding: Any = 0,
+        dilation: Any = 1,
+        bias: bool = True,
+        *,
+        position_channels: Sequence[int],
+        max_entries: int = 2,
+    ):
+        super().__init__(in_channels, out_channels, kernel_size, stride, padding, dilation, bias=bias)
+        position = sorted(set(int(c) for c in position_channels))
+        if not position or position[0] < 0 or position[-1] >= in_channels or len(position) == in_channels:
+            raise ValueError(
+                f"position_channels must be some, not all, of the {in_channels} input channels, got {list(position_channels)}"
+            )
+        if max_entries < 1:
+            raise ValueError(f"max_entries must be >= 1, got {max_entries}")
+        self.position_channels = position
+        self.image_channels = [c for c in range(in_channels) if c not in set(position)]
+        self.max_entries = max_entries
+        self._position_runs = _runs(self.position_channels)
+        self._init_cache()
+
+    def _init_cache(self) -> None:
+        self._cache: "OrderedDict[Tuple, _Entry]" = OrderedDict()
+        self._lock = threading.Lock()
+
+    def clear_cache(self) -> None:
+        """Drop every cached response."""
+        with self._lock:
+            self._cache.clear()
+
+    # a lock cannot be pickled or deep-copied: copies start with an empty cache
+    def __getstate__(self) -> Dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k not in ("_cache", "_lock")}
+
+    def __setstate__(self, state: Dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self._init_cache()
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, position_channels={list(self.position_channels)}"
+
+    def _cache_applies(self, x: Tensor) -> bool:
+        return (
+            not self.training
+            and not torch.is_grad_enabled()
+            and x.ndim == 4
+            and not torch.jit.is_scripting()
+            and not torch.jit.is_tracing()
+            and not torch.compiler.is_compiling()
+        )
+
+    def _matches(self, x: Tensor, position_input: Tensor) -> bool:
+        """Whether every image of ``x`` carries exactly ``position_input`` ``[P, H, W]``."""
+        for image in x:
+            start = 0
+            for run in self._position_runs:
+                stop = start + run.stop - run.start
+                if not torch.equal(image[run], position_input[start:stop]):
+                    return False
+                start = stop
+        return True
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self._cache_applies(x):
+            return super().forward(x)
+        device = x.device.type
+        autocast = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
+        key = (tuple(x.shape[1:]), x.dtype, x.device, autocast)
+        position_weight = self.weight[:, self.position_channels]
+        with self._lock:
+            entry = self._cache.get(key)
+            if entry is not None:
+                self._cache.move_to_end(key)
+        if entry is None or not (
+            torch.equal(position_weight, entry.position_weight) and self._matches(x, entry.position_input)
+        ):
+            # first sight of this position input: the plain convolution, and remember the input
+            position_input = x[0, self.position_channels]
+            if x.shape[0] == 1 or self._matches(x, position_input):
+                self._store(key, _Entry(position_input, position_weight, None))
+            return super().forward(x)
+        response = entry.response
+        if response is None:
+            # second sight: compute the position channels' response once, on one image
+            response = self._conv_forward(entry.position_input[None], position_weight, None)
+            self._store(key, entry._replace(response=response))
+        out = self._conv_forward(x[:, self.image_channels], self.weight[:, self.image_channels], self.bias)
+        return out.add_(response)
+
+    def _store(self, key: Tuple, entry: _Entry) -> None:
+        with self._lock:
+            self._cache[key] = entry
+            self._cache.move_to_end(key)
+            while len(self._cache) > self.max_entries:
+                self._cache.popitem(last=False)

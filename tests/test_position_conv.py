@@ -1,0 +1,240 @@
+"""conv1's cached response to the position channels: equal to the plain convolution, and only where exact."""
+
+import copy
+import io
+import pickle
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from conftest import FEW_PROPOSALS, make_scene
+from uni6d_tv.frame import ChannelConfig, network_input
+from uni6d_tv.models import PositionCachedConv2d, uni6d_resnet18_fpn
+from uni6d_tv.models.position_conv import position_channel_indices
+
+CHANNELS = ChannelConfig(pe_dim=8)
+
+
+def _frame(seed=0, height=48, width=64):
+    return make_scene(height=height, width=width, seed=seed).frame
+
+
+def _network_input(*frames):
+    return torch.stack([network_input(f.as_subclass(torch.Tensor), CHANNELS) for f in frames])
+
+
+def _conv(**kwargs):
+    torch.manual_seed(0)
+    conv = PositionCachedConv2d(
+        CHANNELS.num_channels, 16, 7, 2, 3, bias=False, position_channels=position_channel_indices(CHANNELS), **kwargs
+    )
+    return conv.eval()
+
+
+def _plain(conv, x):
+    return F.conv2d(x, conv.weight, conv.bias, conv.stride, conv.padding)
+
+
+class _CountingInputs:
+    """Records the input channel count of every convolution the module runs."""
+
+    def __init__(self, conv):
+        self.seen = []
+        original = conv._conv_forward
+
+        def counting(x, weight, bias):
+            self.seen.append(x.shape[1])
+            return original(x, weight, bias)
+
+        conv._conv_forward = counting
+
+
+def test_position_channels_are_uv_and_pe():
+    names = CHANNELS.names
+    assert [names[i] for i in position_channel_indices(CHANNELS)] == ["u", "v"] + [n for n in names if n.startswith("pe_")]
+    assert position_channel_indices(ChannelConfig.parse("rgbd+xy+nrm")) == ()
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_cached_path_equals_the_plain_convolution(bias):
+    conv = PositionCachedConv2d(
+        CHANNELS.num_channels, 16, 7, 2, 3, bias=bias, position_channels=position_channel_indices(CHANNELS)
+    ).eval()
+    counter = _CountingInputs(conv)
+    first, second = _network_input(_frame(0)), _network_input(_frame(1))  # other images, the same pixel grid
+    with torch.no_grad():
+        outputs = [conv(x) for x in (first, second, first)]
+    num_image = CHANNELS.num_channels - len(conv.position_channels)
+    # first sight: plain; second: the position response once, then the image channels; then image channels only
+    assert counter.seen == [CHANNELS.num_channels, len(conv.position_channels), num_image, num_image]
+    for x, out in zip((first, second, first), outputs):
+        torch.testing.assert_close(out, _plain(conv, x), rtol=1e-5, atol=1e-5)
+
+
+def test_a_batch_of_frames_of_one_size_shares_the_response():
+    conv = _conv()
+    counter = _CountingInputs(conv)
+    batch = _network_input(_frame(0), _frame(1), _frame(2))
+    with torch.inference_mode():
+        conv(batch)
+        out = conv(batch)
+    assert counter.seen[-1] == CHANNELS.num_channels - len(conv.position_channels)
+    torch.testing.assert_close(out, _plain(conv, batch), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("change", ["flip", "crop_shift", "one_image_flipped"])
+def test_flipped_or_cropped_frames_miss_the_cache(change):
+    conv = _conv()
+    frame = _frame(0)
+    with torch.no_grad():
+        conv(_network_input(frame))
+        conv(_network_input(frame))  # the response is cached now
+    counter = _CountingInputs(conv)
+    if change == "flip":
+        other = _network_input(frame.flip(-1))
+    elif change == "crop_shift":
+        # a crop of a larger frame, of the same size: u, v start at (8, 8), not (0, 0)
+        other = _network_input(_frame(0, height=56, width=72)[:, 8:, 8:])
+    else:
+        other = _network_input(frame, frame.flip(-1))
+    with torch.no_grad():
+        out = conv(other)
+    assert counter.seen == [CHANNELS.num_channels]  # the plain convolution
+    torch.testing.assert_close(out, _plain(conv, other), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("how", ["no_grad_copy", "data", "load_state_dict", "optimizer_step"])
+def test_changed_weights_invalidate_the_cache(how):
+    conv = _conv()
+    x = _network_input(_frame(0))
+    with torch.no_grad():
+        conv(x)
+        conv(x)
+    new_weight = torch.randn_like(conv.weight)
+    if how == "no_grad_copy":
+        with torch.no_grad():
+            conv.weight.copy_(new_weight)
+    elif how == "data":
+        conv.weight.data.copy_(new_weight)  # .data bypasses the version counter
+    elif how == "load_state_dict":
+        conv.load_state_dict({"weight": new_weight})
+    else:
+        conv.train()
+        _plain(conv, x).square().sum().backward()
+        torch.optim.SGD(conv.parameters(), lr=0.1).step()
+        conv.eval()
+    with torch.no_grad():
+        out = conv(x)
+    assert not torch.equal(out, torch.zeros_like(out))
+    torch.testing.assert_close(out, _plain(conv, x), rtol=1e-5, atol=1e-5)
+
+
+def test_training_and_autograd_use_the_plain_convolution():
+    conv = _conv()
+    counter = _CountingInputs(conv)
+    x = _network_input(_frame(0))
+    conv(x)  # eval, but autograd records
+    conv.train()
+    with torch.no_grad():
+        conv(x)
+        conv(x)
+    assert counter.seen == [CHANNELS.num_channels] * 3 and not conv._cache
+
+
+def test_autocast_bf16_keeps_its_own_entry():
+    conv = _conv()
+    x = _network_input(_frame(0))
+    with torch.no_grad():
+        conv(x), conv(x)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            conv(x)
+            out = conv(x)
+    assert out.dtype == torch.bfloat16 and len(conv._cache) == 2
+    torch.testing.assert_close(out.float(), _plain(conv, x), rtol=0.05, atol=0.05)
+
+
+def test_cache_is_bounded():
+    conv = _conv(max_entries=2)
+    with torch.no_grad():
+        for size in ((32, 48), (40, 48), (48, 64)):
+            conv(_network_input(_frame(0, *size)))
+    assert [key[0][1:] for key in conv._cache] == [(40, 48), (48, 64)]
+
+
+def test_copies_and_threads():
+    conv = _conv()
+    x = _network_input(_frame(0))
+    with torch.no_grad():
+        conv(x)
+        conv(x)
+        for clone in (copy.deepcopy(conv), pickle.loads(pickle.dumps(conv))):
+            assert not clone._cache
+            torch.testing.assert_close(clone(x), _plain(conv, x), rtol=1e-5, atol=1e-5)
+    frames = [_network_input(_frame(0, *size)) for size in ((48, 64), (32, 48)) * 4]
+
+    def run(inp):
+        with torch.no_grad():
+            return conv(inp)
+
+    with ThreadPoolExecutor(4) as pool:
+        for inp, out in zip(frames, pool.map(run, frames)):
+            torch.testing.assert_close(out, _plain(conv, inp), rtol=1e-5, atol=1e-5)
+
+
+def test_invalid_position_channels():
+    with pytest.raises(ValueError, match="position_channels"):
+        PositionCachedConv2d(4, 8, 3, position_channels=[4])
+    with pytest.raises(ValueError, match="position_channels"):
+        PositionCachedConv2d(4, 8, 3, position_channels=[0, 1, 2, 3])
+
+
+def _model():
+    torch.manual_seed(0)
+    return uni6d_resnet18_fpn(
+        weights_backbone=None, num_classes=3, channels=CHANNELS, min_size=48, max_size=64, **FEW_PROPOSALS
+    ).eval()
+
+
+def test_model_predictions_equal_those_of_the_plain_convolution():
+    model = _model()
+    conv = model.backbone.body.conv1
+    assert isinstance(conv, PositionCachedConv2d)
+    frames = [_frame(0), _frame(1)]
+    with torch.no_grad():
+        cached = [model([f])[0] for f in frames + frames]
+        plain = nn.Conv2d(conv.in_channels, conv.out_channels, 7, 2, 3, bias=False)
+        plain.weight = conv.weight
+        model.backbone.body.conv1 = plain
+        reference = [model([f])[0] for f in frames + frames]
+    assert conv._cache and next(iter(conv._cache.values())).response is not None
+    for got, expected in zip(cached, reference):
+        assert got.keys() == expected.keys()
+        for key in got:
+            torch.testing.assert_close(got[key], expected[key], rtol=1e-4, atol=1e-4)
+
+
+def test_state_dict_is_that_of_the_plain_convolution():
+    model = _model()
+    # a checkpoint of a model whose conv1 was a plain nn.Conv2d, as before the cache
+    old = _model()
+    conv = old.backbone.body.conv1
+    plain = nn.Conv2d(conv.in_channels, conv.out_channels, 7, 2, 3, bias=False)
+    with torch.no_grad():
+        plain.weight.copy_(torch.randn_like(plain.weight))
+    old.backbone.body.conv1 = plain
+    buffer = io.BytesIO()
+    torch.save(old.state_dict(), buffer)
+    buffer.seek(0)
+    state = torch.load(buffer, weights_only=True)
+    assert list(state) == list(model.state_dict())
+    model.load_state_dict(state)
+    torch.testing.assert_close(model.backbone.body.conv1.weight, plain.weight, rtol=0, atol=0)
+    frame = _frame(0)
+    with torch.no_grad():
+        for _ in range(2):
+            out = model([frame])[0]
+        expected = old([frame])[0]
+    torch.testing.assert_close(out["boxes"], expected["boxes"], rtol=1e-4, atol=1e-4)
