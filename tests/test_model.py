@@ -382,7 +382,8 @@ def test_one_eval_model_serves_four_threads_at_once(batch):
 
         def predict(frame):
             barrier.wait()
-            return model([frame])[0]
+            with torch.no_grad():  # grad mode is per thread: the pool's threads do not inherit it
+                return model([frame])[0]
 
         with ThreadPoolExecutor(len(frames)) as pool:
             concurrent = list(pool.map(predict, frames))

@@ -23,7 +23,10 @@ def _frame(seed=0, height=48, width=64):
 
 
 def _network_input(*frames):
-    return torch.stack([network_input(f.as_subclass(torch.Tensor), CHANNELS) for f in frames])
+    """The normalised network input of frames, batched, as conv1 sees it."""
+    mean = torch.tensor(CHANNELS.image_mean)[:, None, None]
+    std = torch.tensor(CHANNELS.image_std)[:, None, None]
+    return torch.stack([(network_input(f.as_subclass(torch.Tensor), CHANNELS) - mean) / std for f in frames])
 
 
 def _conv(**kwargs):
@@ -67,9 +70,10 @@ def test_cached_path_equals_the_plain_convolution(bias):
     first, second = _network_input(_frame(0)), _network_input(_frame(1))  # other images, the same pixel grid
     with torch.no_grad():
         outputs = [conv(x) for x in (first, second, first)]
-    num_image = CHANNELS.num_channels - len(conv.position_channels)
-    # first sight: plain; second: the position response once, then the image channels; then image channels only
-    assert counter.seen == [CHANNELS.num_channels, len(conv.position_channels), num_image, num_image]
+    num_position = len(conv.position_channels)
+    num_image = CHANNELS.num_channels - num_position
+    # the position response once (on the first frame), then only the image channels
+    assert counter.seen == [num_position, num_image, num_image, num_image]
     for x, out in zip((first, second, first), outputs):
         torch.testing.assert_close(out, _plain(conv, x), rtol=1e-5, atol=1e-5)
 
@@ -81,7 +85,8 @@ def test_a_batch_of_frames_of_one_size_shares_the_response():
     with torch.inference_mode():
         conv(batch)
         out = conv(batch)
-    assert counter.seen[-1] == CHANNELS.num_channels - len(conv.position_channels)
+    num_position = len(conv.position_channels)
+    assert counter.seen == [num_position] + [CHANNELS.num_channels - num_position] * 2
     torch.testing.assert_close(out, _plain(conv, batch), rtol=1e-5, atol=1e-5)
 
 
@@ -102,8 +107,23 @@ def test_flipped_or_cropped_frames_miss_the_cache(change):
         other = _network_input(frame, frame.flip(-1))
     with torch.no_grad():
         out = conv(other)
-    assert counter.seen == [CHANNELS.num_channels]  # the plain convolution
+    num_position = len(conv.position_channels)
+    if change == "one_image_flipped":
+        assert counter.seen == [CHANNELS.num_channels]  # the plain convolution
+    else:
+        assert counter.seen == [num_position, CHANNELS.num_channels - num_position]  # a new response
     torch.testing.assert_close(out, _plain(conv, other), rtol=1e-5, atol=1e-5)
+
+
+def test_the_output_does_not_depend_on_the_cache():
+    """Bit for bit: a cold and a warm cache give the same output (concurrent calls agree with sequential ones)."""
+    frames = [_network_input(_frame(0)), _network_input(_frame(1)), _network_input(_frame(0).flip(-1))]
+    with torch.no_grad():
+        cold = [_conv()(x) for x in frames]
+        warm = _conv()
+        warm_outputs = [warm(x) for x in frames + frames]
+    for out, expected in zip(warm_outputs, cold + cold):
+        torch.testing.assert_close(out, expected, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("how", ["no_grad_copy", "data", "load_state_dict", "optimizer_step"])
@@ -112,8 +132,8 @@ def test_changed_weights_invalidate_the_cache(how):
     x = _network_input(_frame(0))
     with torch.no_grad():
         conv(x)
-        conv(x)
-    new_weight = torch.randn_like(conv.weight)
+        before = conv(x)
+    new_weight = 0.05 * torch.randn_like(conv.weight)  # kaiming's scale for 27 x 7 x 7 inputs
     if how == "no_grad_copy":
         with torch.no_grad():
             conv.weight.copy_(new_weight)
@@ -123,12 +143,12 @@ def test_changed_weights_invalidate_the_cache(how):
         conv.load_state_dict({"weight": new_weight})
     else:
         conv.train()
-        _plain(conv, x).square().sum().backward()
-        torch.optim.SGD(conv.parameters(), lr=0.1).step()
+        conv(x).sum().backward()
+        torch.optim.SGD(conv.parameters(), lr=1e-3).step()
         conv.eval()
     with torch.no_grad():
         out = conv(x)
-    assert not torch.equal(out, torch.zeros_like(out))
+    assert (out - before).abs().max() > 1e-2  # the weights did change
     torch.testing.assert_close(out, _plain(conv, x), rtol=1e-5, atol=1e-5)
 
 

@@ -6,12 +6,13 @@ frame of one size then carries the same values there. A convolution is linear in
 ``conv(x) = conv_image(x_image) + conv_position(x_position)``, so the second term can be
 computed once and added. An exact comparison of the position channels with the cached input
 (a memory compare, far cheaper than the convolution) decides whether the cached term applies;
-otherwise the plain convolution runs.
+otherwise it is computed again (the plain convolution runs only for a batch of frames whose
+position channels differ).
 """
 
 import threading
 from collections import OrderedDict
-from typing import Any, Dict, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Dict, NamedTuple, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -48,26 +49,27 @@ def _runs(indices: Sequence[int]) -> Tuple[slice, ...]:
 
 class _Entry(NamedTuple):
     """One input size's cached position channels ``[P, H, W]``, the position filters they were
-    convolved with ``[O, P, k, k]``, and their response ``[1, O, H', W']`` (None until the same
-    position input comes a second time, so a stream of distinct inputs never pays for it)."""
+    convolved with ``[O, P, k, k]``, and their response ``[1, O, H', W']``."""
 
     position_input: Tensor
     position_weight: Tensor
-    response: Optional[Tensor]
+    response: Tensor
 
 
 class PositionCachedConv2d(nn.Conv2d):
     """``nn.Conv2d`` that, at inference, adds a cached response to its position-only input channels.
 
     In training, with autograd recording, or while tracing, scripting or compiling, it is
-    exactly ``nn.Conv2d``. Otherwise, for an input ``[B, C, H, W]`` whose position channels
-    equal (``torch.equal``, in every image of the batch) those of an earlier input of the same
-    shape, dtype, device and autocast state, and whose position filters equal those that
-    response was computed with, it convolves only the other channels and adds the cached
-    response. Any other input runs the plain convolution. The comparison of the filters (a copy
-    of ``weight[:, position_channels]`` is kept with each entry) makes any change of the weights
-    invalidate the cache, including in-place changes through ``.data`` that do not bump the
-    weight's version counter.
+    exactly ``nn.Conv2d``. Otherwise, for an input ``[B, C, H, W]`` whose images all carry the
+    same position channels, it convolves the other channels and adds the response to the
+    position channels, taken from the cache when an earlier input of the same shape, dtype,
+    device and autocast state carried exactly (``torch.equal``) the same position channels and
+    met exactly the same position filters; else computed on one image and cached. The output
+    is therefore the same whatever the cache holds (equal to the plain convolution within float
+    rounding). A batch whose images' position channels differ runs the plain convolution.
+    Comparing the filters (each entry keeps a copy of ``weight[:, position_channels]``)
+    invalidates the cache on any change of the weights, including in-place changes through
+    ``.data``, which do not bump the weight's version counter.
 
     The parameters and the state dict are ``nn.Conv2d``'s. The cache holds at most
     ``max_entries`` input sizes (least recently used dropped) and is guarded by a lock, so one
@@ -161,25 +163,21 @@ class PositionCachedConv2d(nn.Conv2d):
             entry = self._cache.get(key)
             if entry is not None:
                 self._cache.move_to_end(key)
-        if entry is None or not (
-            torch.equal(position_weight, entry.position_weight) and self._matches(x, entry.position_input)
+        if not (
+            entry is not None
+            and torch.equal(position_weight, entry.position_weight)
+            and self._matches(x, entry.position_input)
         ):
-            # first sight of this position input: the plain convolution, and remember the input
             position_input = x[0, self.position_channels]
-            if x.shape[0] == 1 or self._matches(x, position_input):
-                self._store(key, _Entry(position_input, position_weight, None))
-            return super().forward(x)
-        response = entry.response
-        if response is None:
-            # second sight: compute the position channels' response once, on one image
-            response = self._conv_forward(entry.position_input[None], position_weight, None)
-            self._store(key, entry._replace(response=response))
+            if x.shape[0] > 1 and not self._matches(x[1:], position_input):
+                return super().forward(x)  # the images' grids differ: no one response fits them all
+            # computed exactly as a cached one is used, so that the output never depends on the cache
+            response = self._conv_forward(position_input[None], position_weight, None)
+            entry = _Entry(position_input, position_weight, response)
+            with self._lock:
+                self._cache[key] = entry
+                self._cache.move_to_end(key)
+                while len(self._cache) > self.max_entries:
+                    self._cache.popitem(last=False)
         out = self._conv_forward(x[:, self.image_channels], self.weight[:, self.image_channels], self.bias)
-        return out.add_(response)
-
-    def _store(self, key: Tuple, entry: _Entry) -> None:
-        with self._lock:
-            self._cache[key] = entry
-            self._cache.move_to_end(key)
-            while len(self._cache) > self.max_entries:
-                self._cache.popitem(last=False)
+        return out.add_(entry.response)
