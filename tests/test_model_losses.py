@@ -6,6 +6,7 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 from torchvision.models.detection.roi_heads import project_masks_on_boxes
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import roi_align
 
 from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, encode_rgbd, network_input
@@ -209,6 +210,23 @@ def test_transform_normalises_every_channel_without_resizing():
     expected = (network_input(frame, config) - mean[:, None, None]) / std[:, None, None]
     assert images.tensors.shape == (1, config.num_channels, 24, 32)
     torch.testing.assert_close(images.tensors[0], expected)
+
+
+@pytest.mark.parametrize("sizes", [[(24, 32)], [(24, 32), (20, 30)], [(20, 30)]])
+def test_transform_batches_as_torchvision(sizes):
+    """One image of a multiple of size_divisible is batched as a view of itself; the batch is torchvision's."""
+    config = ChannelConfig()
+    transform = Uni6DTransform(24, 32, config, size_divisible=8).eval()
+    normalised = [transform.normalize(small_frame(*size)) for size in sizes]
+    batch = transform.batch_images(normalised, size_divisible=8)
+    expected = GeneralizedRCNNTransform.batch_images(transform, normalised, size_divisible=8)
+    assert batch.shape == expected.shape and torch.equal(batch, expected)
+    assert (batch.data_ptr() == normalised[0].data_ptr()) == (sizes == [(24, 32)])
+    # at scale 1 the resize returns its input; equal to torchvision's resizing of the RGB channels
+    resized, _ = transform.resize(normalised[0])
+    rgb, _ = GeneralizedRCNNTransform.resize(transform, normalised[0][:3])
+    if sizes == [(24, 32)]:
+        assert resized is normalised[0] and torch.equal(rgb, normalised[0][:3])
 
 
 def test_transform_resizes_rgb_bilinear_and_geometry_nearest():

@@ -149,6 +149,14 @@ def _gather_matched(targets: List[Dict[str, Tensor]], matched_idxs: List[Tensor]
     return torch.cat([t[key][idxs] for t, idxs in zip(targets, matched_idxs)])
 
 
+def _channels(images: Tensor, channels: List[int]) -> Tensor:
+    """``images[:, channels]``; a run of consecutive channels as a slice, so that it is not copied."""
+    first = channels[0]
+    if channels == list(range(first, first + len(channels))):
+        return images[:, first : first + len(channels)]
+    return images[:, channels]
+
+
 def _select_class(per_class: Tensor, labels: Tensor) -> Tensor:
     """The prediction of each RoI's own class: ``[K, num_classes, ...]`` -> ``[K, ...]``."""
     return per_class[torch.arange(labels.numel(), device=labels.device), labels]
@@ -418,7 +426,7 @@ class Uni6DRoIHeads(RoIHeads):
                     "[B, C, H, W] batched network input, to the RoI heads (Uni6D.forward does)"
                 )
             # the box pooler's grid (sampling_ratio 2), on the unscaled input
-            geometry = roi_align(network_input[:, self.rt_input_channels], rois.boxes, pooled.shape[-2:], 1.0, 2)
+            geometry = roi_align(_channels(network_input, self.rt_input_channels), rois.boxes, pooled.shape[-2:], 1.0, 2)
             pooled = torch.cat([pooled.flatten(1), geometry.flatten(1)], dim=1)
         pose_features = self.rt_head(pooled)
         quaternions, translations = self.rt_predictor(pose_features)

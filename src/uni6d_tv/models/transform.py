@@ -5,11 +5,12 @@ torchvision plus ``rotations`` / ``translations`` (object to camera, metres), wh
 leaves alone, and ``obj_coords``, a per-pixel map resized with the image.
 """
 
-from typing import Any, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torchvision import _is_tracing
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from ..frame import FRAME_LAYOUT, ChannelConfig, network_input
@@ -116,12 +117,21 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         rgb, target = super().resize(image[_RGB], target)
         size = rgb.shape[-2:]
         if size == image.shape[-2:]:
-            return torch.cat((rgb, image[_RGB.stop :])), target
+            # bilinear resampling at scale 1 samples each pixel at its own centre: rgb is image[:3]
+            return image, target
         values = F.interpolate(image[None, _RGB.stop :], size=size, mode="nearest")[0]
         if target is not None and "obj_coords" in target:
             # the same nearest sampling as torchvision's masks, so each coordinate stays on its mask
             target["obj_coords"] = F.interpolate(target["obj_coords"][None], size=size, mode="nearest")[0]
         return torch.cat((rgb, values)), target
+
+    def batch_images(self, images: List[Tensor], size_divisible: int = 32) -> Tensor:
+        """torchvision's zero-padded batch; one image whose sides are multiples of ``size_divisible``
+        is batched as a view of itself, without the copy into a zero-filled tensor."""
+        height, width = images[0].shape[-2:]
+        if len(images) == 1 and height % size_divisible == 0 and width % size_divisible == 0 and not _is_tracing():
+            return images[0][None]
+        return super().batch_images(images, size_divisible)
 
     def __repr__(self) -> str:
         indent = "\n    "
