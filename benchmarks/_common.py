@@ -21,6 +21,8 @@ from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 
+from uni6d_tv.engine.device import synchronize
+
 __all__ = [
     "REPO_ROOT",
     "SHARED_YCBV_MODELS",
@@ -89,11 +91,6 @@ def start_run(
         parser.error("--device cuda but CUDA is not available")
     print_header(device)
     return args, device
-
-
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def alternate(

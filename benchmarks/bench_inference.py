@@ -130,7 +130,7 @@ def main(argv=None) -> None:
     parser.add_argument("--channels", default="all", help="Uni6D channel spec (default all)")
     parser.add_argument("--arch", choices=("resnet50", "resnet18"), default="resnet50")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--amp", action="store_true", help="autocast float16 (CUDA)")
+    parser.add_argument("--amp", action="store_true", help="autocast: float16 on CUDA, bfloat16 on the CPU")
     parser.add_argument("--channels-last", action="store_true", help="channels_last weights")
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
     args, device = start_run(parser, argv)
@@ -140,7 +140,7 @@ def main(argv=None) -> None:
     rgb, depth, K = test_image(width, height)
     rgb_host = torch.from_numpy(rgb)
     depth_host = torch.from_numpy(depth)
-    autocast = torch.autocast(device_type=device.type, dtype=torch.float16, enabled=args.amp)
+    autocast = torch.autocast(device_type=device.type, enabled=args.amp)  # the device's dtype: float16 / bfloat16
     timed_input = _TimedNetworkInput(device)
     counts = {}
 

@@ -80,7 +80,7 @@ def main(argv=None) -> None:
                         "a low value (e.g. 0.05) fills the sampler's positive quota as a trained RPN does, "
                         "so the heads that run on positives (mask, abc, RT) cost what they cost in real training")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--amp", action="store_true", help="autocast float16 with a GradScaler (CUDA)")
+    parser.add_argument("--amp", action="store_true", help="autocast: float16 with a GradScaler on CUDA, bfloat16 on the CPU")
     args, device = start_run(parser, argv)
     models_dir = args.models or (SHARED_YCBV_MODELS if SHARED_YCBV_MODELS.is_dir() else None)
     samples, dataset = synthetic_samples(args.batch, args.size, models_dir=models_dir, seed=0)
@@ -116,7 +116,7 @@ def main(argv=None) -> None:
     def step(name):
         def run():
             images, batch_targets = inputs[name]
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=args.amp):
+            with torch.autocast(device_type=device.type, enabled=args.amp):  # float16 on CUDA, bfloat16 on the CPU
                 loss_dict = models[name](list(images), [dict(t) for t in batch_targets])
                 loss = sum(loss_dict.values())
             optimizers[name].zero_grad(set_to_none=True)

@@ -34,6 +34,7 @@ from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_CLASSES, YCBV_SYMMETRIC_IDS  # noqa: E402
 from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
 from uni6d_tv.engine.data import collate_fn, spread_frames  # noqa: E402
+from uni6d_tv.engine.device import synchronize, to_device  # noqa: E402
 from uni6d_tv.engine.evaluate import DatasetClasses, evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
 from uni6d_tv.models import uni6d_resnet18_fpn, uni6d_resnet50_fpn  # noqa: E402
@@ -106,16 +107,14 @@ def seconds_per_step(model, dataset, config: TrainConfig, device: torch.device, 
         except StopIteration:
             batches = iter(loader)
             images, targets = next(batches)
-        images = [i.to(device) for i in images]
-        targets = [{k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in t.items()} for t in targets]
+        images, targets = list(to_device(images, device)), list(to_device(targets, device))
         with torch.autocast(device_type=device.type, enabled=scaler.is_enabled()):
             loss = sum(model(images, targets).values())
         optimizer.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(optimizer)
         scaler.update()
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        synchronize(device)
         times.append(time.perf_counter() - start)
     steady = sorted(times[len(times) // 3 :] or times)
     return steady[len(steady) // 2]

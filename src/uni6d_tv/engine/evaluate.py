@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
 from .data import collate_fn
+from .device import synchronize
 
 __all__ = ["DatasetClasses", "EvaluationResult", "evaluate", "fit_evaluator", "pose_evaluator"]
 
@@ -157,8 +158,7 @@ def evaluate(
         frames = [f.to(device) for f in frames]
         started = time.perf_counter()
         outputs = model(frames)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        synchronize(device)
         elapsed = (time.perf_counter() - started) / len(frames)
         seconds += elapsed * len(frames)
         images_done += len(frames)

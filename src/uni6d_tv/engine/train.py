@@ -39,6 +39,7 @@ from .checkpoint import (
 )
 from .config import TrainConfig
 from .data import SeededDataset, aspect_ratio_groups, build_train_loader
+from .device import to_device
 from .schedule import build_lr_scheduler, rt_weight_at
 
 __all__ = ["DistributedContext", "FitResult", "train_one_epoch", "fit", "CHECKPOINT_NAME", "LOG_NAME"]
@@ -123,16 +124,6 @@ def _unwrap(model: nn.Module) -> nn.Module:
     return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
 
 
-def _to_device(obj: Any, device: torch.device) -> Any:
-    if isinstance(obj, Tensor):
-        return obj.to(device, non_blocking=True)
-    if isinstance(obj, Mapping):
-        return {k: _to_device(v, device) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(_to_device(v, device) for v in obj)
-    return obj
-
-
 # --- one epoch -------------------------------------------------------------------------------
 
 
@@ -185,8 +176,7 @@ def train_one_epoch(
     bar = tqdm(total=total, initial=start_iter, desc=description, disable=not progress, dynamic_ncols=True)
     try:
         for iteration, (images, targets) in enumerate(data_loader, start=start_iter + 1):
-            images = [img.to(device, non_blocking=True) for img in images]
-            targets = [_to_device(t, device) for t in targets]
+            images, targets = list(to_device(images, device)), list(to_device(targets, device))
             with torch.autocast(device_type=device.type, enabled=use_amp):
                 loss_dict = model(images, targets)
                 loss = sum(loss_dict.values())

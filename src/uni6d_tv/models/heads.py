@@ -72,12 +72,13 @@ class RTPredictor(nn.Module):
 
         Returns:
             tuple[Tensor, Tensor]: unit quaternions ``[K, num_classes, 4]`` and translations
-            ``[K, num_classes, 3]`` (metres).
+            ``[K, num_classes, 3]`` (metres), float32 also under autocast.
         """
         x = x.flatten(start_dim=1)
-        quaternions = self.quaternion(x).view(-1, self.num_classes, 4)
+        # float32 from here whatever autocast ran the layers in: unit norm and millimetres need it
+        quaternions = self.quaternion(x).float().view(-1, self.num_classes, 4)
         quaternions = quaternions / quaternions.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        translations = self.translation(x).view(-1, self.num_classes, 3)
+        translations = self.translation(x).float().view(-1, self.num_classes, 3)
         return quaternions, translations * self.translation_scale + self.translation_mean
 
 

@@ -15,7 +15,6 @@ from collections import OrderedDict
 from typing import Any, Dict, NamedTuple, Sequence, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn, Tensor
 
 from ..frame import ChannelConfig
