@@ -12,7 +12,8 @@ softmax score, so that both keep exactly K detections per image (checked) and ru
 and pose branches on the same number of boxes. Both resize to the same ``min_size`` /
 ``max_size``. Reported: the median time of each, their ratio, and the share of Uni6D's time
 spent encoding the input (``encode_rgbd`` + ``network_input``).
-Targets (issue 6): ratio <= 1.10 including encoding; encoding <= 3 % of the time.
+Targets (issue 14): ratio <= 1.05 including encoding (issue 6: 1.10); encoding <= 3 % of the time.
+Also printed: Uni6D's time against the paper's 39 ms a frame (meaningful on a GPU).
 
     python benchmarks/bench_inference.py [--size 640x480] [--repeats 7] [--threads N]
     python benchmarks/bench_inference.py --device cuda --amp --channels-last [--compile]
@@ -41,6 +42,8 @@ from uni6d_tv.models import uni6d_resnet50_fpn, uni6d_resnet18_fpn  # noqa: E402
 
 # below every softmax score, so no detection is dropped for its score
 _SCORE_THRESH = -1.0
+# the paper's Uni6D inference time a frame (Jiang et al., CVPR 2022)
+_PAPER_MS = 39.0
 
 
 def parse_size(text: str):
@@ -192,7 +195,9 @@ def main(argv=None) -> None:
     print(f"{'  of which encode_rgbd':28}{encode_ms:>10.1f}")
     print(f"{'  of which network_input':28}{input_ms:>10.1f}")
     print(f"ratio Uni6D / stock (medians): {uni6d_ms / stock_ms:.3f}   "
-          f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.10)")
+          f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.05)")
+    print(f"paper (Uni6D, CVPR 2022, its GPU): 39 ms a frame; here Uni6D {uni6d_ms:.1f} ms ({uni6d_ms / _PAPER_MS:.2f}x), "
+          f"stock {stock_ms:.1f} ms")
     print(f"encoding share of Uni6D time: {100 * (encode_ms + input_ms) / uni6d_ms:.2f} % "
           f"(encode_rgbd {100 * encode_ms / uni6d_ms:.2f} % + network_input {100 * input_ms / uni6d_ms:.2f} %; target <= 3 %)")
     print(f"load average at end: {load_average()}")

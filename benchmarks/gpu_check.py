@@ -2,16 +2,17 @@
 
 1. Renders ``--train-images`` + ``--test-images`` synthetic YCB-Video scenes with
    ``uni6d_tv.synth`` (the meshes of ``--models`` when given, else the built-in objects).
-2. Times a few training steps, sizes the run to ``--train-minutes`` (allowing for steps 25 %
-   slower once the RPN finds the objects; the learning-rate and λ0 schedules are stretched
-   over exactly that many steps) and trains with
+2. Times a few training steps, sizes the run to ``--train-minutes`` or to what is left of
+   ``--budget-seconds`` (which also scales the scene counts down), allowing for steps 25 %
+   slower once the RPN finds the objects (the learning-rate and λ0 schedules are stretched
+   over exactly that many steps), and trains with
    ``uni6d_tv.engine.fit`` (AMP on CUDA).
 3. Evaluates on the held-out scenes: ADD-S AUC, ADD(S) AUC, translation error, COCO AP.
 
 ``--dry-run`` does all of it on the CPU at toy size (ResNet-18, a few 96x72 images, seconds of
 training), to check the script end to end on a machine without a GPU.
 
-    python benchmarks/gpu_check.py --out /tmp/uni6d_gpu_check [--models ../shared/data/ycbv/models]
+    python benchmarks/gpu_check.py --out /tmp/uni6d_gpu_check [--models ../shared/data/ycbv/models] [--budget-seconds S]
 """
 
 from __future__ import annotations
@@ -128,7 +129,10 @@ def main(argv=None) -> None:
     parser.add_argument("--size", type=parse_size, default=(640, 480), help="scene size WIDTHxHEIGHT")
     parser.add_argument("--train-images", type=int, default=2000)
     parser.add_argument("--test-images", type=int, default=200)
-    parser.add_argument("--train-minutes", type=float, default=6.0, help="training budget")
+    parser.add_argument("--train-minutes", type=float, default=6.0, help="training budget (without --budget-seconds)")
+    parser.add_argument("--budget-seconds", type=float, default=None,
+                        help="the whole run's time (rendering, training, evaluation): sizes the scene counts "
+                        "(at most --train-images / --test-images) and the training to fit in it")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=0.01)
     parser.add_argument("--arch", choices=("resnet50", "resnet18"), default="resnet50")
@@ -147,6 +151,10 @@ def main(argv=None) -> None:
         args.weights_backbone = None
         # one thread: on a CPU shared with other jobs, two threads can wait on each other for 10x longer
         torch.set_num_threads(1)
+    if args.budget_seconds is not None and not args.dry_run:
+        # a few scenes a second of budget: rendering takes a small part of it on a GPU machine's cores
+        args.train_images = min(args.train_images, max(64, int(4 * args.budget_seconds)))
+        args.test_images = min(args.test_images, max(16, int(args.budget_seconds / 4)))
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("no CUDA device: run on a GPU machine, or pass --dry-run to test the script on the CPU")
@@ -168,6 +176,14 @@ def main(argv=None) -> None:
     probe = TrainConfig(batch_size=args.batch_size, workers=args.workers, amp=True)
     torch.manual_seed(0)
     per_step = seconds_per_step(build(args, train, symmetric, channels), train, probe, device, steps=1 if args.dry_run else 12)
+    if args.budget_seconds is not None:
+        # what is left after rendering and the probe, less the evaluation (an image costs less
+        # than a training step's share) and the model builds
+        evaluation = len(test) * per_step / args.batch_size + 20.0
+        left = args.budget_seconds - (time.perf_counter() - started) - evaluation - 10.0
+        args.train_minutes = 0.0 if args.dry_run else max(left, 0.0) / 60
+        _stage(f"budget {args.budget_seconds:.0f} s: {args.train_minutes:.2f} minutes of training, "
+               f"{evaluation:.0f} s kept for the evaluation", started)
     # the probe's fresh RPN finds few objects; as it learns, the heads that run on positive RoIs
     # (mask, abc, RT) get more work, so the run is sized for steps up to 25 % slower
     steps = max(int(args.train_minutes * 60 / (1.25 * per_step)), 1)

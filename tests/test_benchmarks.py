@@ -83,10 +83,32 @@ def test_ablation_table_only_needs_no_data(tmp_path, capsys):
 
 def test_gpu_check_dry_run(tmp_path):
     completed = subprocess.run(
-        ["bash", str(BENCHMARKS / "gpu_check.sh"), "--dry-run", str(tmp_path / "check")],
-        cwd=REPO, capture_output=True, text=True, timeout=300,
+        ["bash", str(BENCHMARKS / "gpu_check.sh"), "--dry-run", "--minutes", "5", str(tmp_path / "check")],
+        cwd=REPO, capture_output=True, text=True, timeout=600,  # five Python processes on a shared CPU
     )
     assert completed.returncode == 0, completed.stderr[-3000:]
-    assert "ADD-S AUC" in completed.stdout and "ratio Uni6D / stock" in completed.stdout
+    out = completed.stdout
+    assert "ADD-S AUC" in out and "5 minutes" in out and re.search(r"budget \d+ s: 0\.00 minutes of training", out)
+    for variant in ("fp32", "amp", "channels_last", "amp+channels_last"):
+        timing = (tmp_path / "check" / f"inference_{variant}.txt").read_text()
+        assert "ratio Uni6D / stock" in timing and "paper (Uni6D, CVPR 2022, its GPU): 39 ms" in timing
+        assert f"amp={'amp' in variant}, channels_last={'channels_last' in variant}" in timing
+        assert re.search(rf"^{re.escape(variant)}: ratio Uni6D .* paper", out, re.M)
     record = json.loads((tmp_path / "check" / "results.json").read_text())
     assert record["steps"] >= 1 and "add_s_auc" in record["summary"]
+
+
+def test_gpu_check_refuses_a_bad_minutes_value(tmp_path):
+    completed = subprocess.run(["bash", str(BENCHMARKS / "gpu_check.sh"), "--dry-run", "--minutes", "five"],
+                               cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert completed.returncode == 2 and "--minutes needs a number" in completed.stderr
+
+
+def test_bench_memory_reports_both_modes(capsys):
+    import bench_memory
+
+    bench_memory.main(["--size", "64x48", "--arch", "resnet18", "--batch", "1", "--calls", "1"])
+    out = capsys.readouterr().out
+    assert "peak RSS (VmHWM) during the calls minus RSS (VmRSS) before them" in out
+    for mode in ("inference", "training"):
+        assert re.search(rf"^{mode} +\d+\.\d +\d+\.\d +\d\.\d{{3}}", out, re.M), out
