@@ -136,6 +136,9 @@ def main(argv=None) -> None:
     parser.add_argument("--amp", action="store_true", help="autocast: float16 on CUDA, bfloat16 on the CPU")
     parser.add_argument("--channels-last", action="store_true", help="channels_last weights")
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
+    parser.add_argument("--plain-conv1", action="store_true",
+                        help="also time Uni6D with a plain nn.Conv2d as conv1 (the same weights, no cached "
+                        "response to the position channels), alternating with the others")
     args, device = start_run(parser, argv)
     torch.manual_seed(0)
     width, height = args.size
@@ -165,8 +168,24 @@ def main(argv=None) -> None:
         counts.setdefault("uni6d", set()).add(len(out[0]["boxes"]))
         return {"encode_rgbd": encode, "network_input": timed_input.seconds}
 
+    runs = {"stock": run_stock, "uni6d": run_uni6d}
+    if args.plain_conv1:
+        body = models["uni6d"].backbone.body
+        cached = body.conv1
+        plain = nn.Conv2d(cached.in_channels, cached.out_channels, cached.kernel_size, cached.stride, cached.padding,
+                          bias=False)
+        plain.weight = cached.weight
+
+        def run_uni6d_plain_conv1():
+            body.conv1 = plain
+            try:
+                return run_uni6d()
+            finally:
+                body.conv1 = cached
+
+        runs["uni6d_plain_conv1"] = run_uni6d_plain_conv1
     with timed_input:
-        times = alternate({"stock": run_stock, "uni6d": run_uni6d}, args.repeats, args.warmup, device)
+        times = alternate(runs, args.repeats, args.warmup, device)
 
     print(
         f"input {width}x{height}, network at min_size={models['stock'].transform.min_size[0]} "
@@ -196,6 +215,12 @@ def main(argv=None) -> None:
     print(f"{'  of which network_input':28}{input_ms:>10.1f}")
     print(f"ratio Uni6D / stock (medians): {uni6d_ms / stock_ms:.3f}   "
           f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.05)")
+    if args.plain_conv1:
+        plain_ms = median_ms(times["uni6d_plain_conv1"])
+        plain_ratios = [c / p for c, p in zip(times["uni6d"], times["uni6d_plain_conv1"])]
+        print(f"Uni6D with a plain conv1: median {plain_ms:.1f} ms, ratio to stock {plain_ms / stock_ms:.3f}; "
+              f"cached / plain conv1: {uni6d_ms / plain_ms:.3f} (median of per-round ratios "
+              f"{statistics.median(plain_ratios):.3f})")
     print(f"paper (Uni6D, CVPR 2022, its GPU): 39 ms a frame; here Uni6D {uni6d_ms:.1f} ms ({uni6d_ms / _PAPER_MS:.2f}x), "
           f"stock {stock_ms:.1f} ms")
     print(f"encoding share of Uni6D time: {100 * (encode_ms + input_ms) / uni6d_ms:.2f} % "

@@ -24,8 +24,10 @@ sys.path.insert(0, str(BENCHMARKS))
 def test_bench_inference_prints_ratio_and_encoding_share(capsys):
     import bench_inference
 
-    bench_inference.main(["--size", "64x48", "--arch", "resnet18", "--repeats", "1", "--warmup", "0", "--detections", "5", "--threads", "1"])
+    bench_inference.main(["--size", "64x48", "--arch", "resnet18", "--repeats", "1", "--warmup", "0", "--detections", "5", "--threads", "1",
+                          "--plain-conv1"])
     out = capsys.readouterr().out
+    assert re.search(r"cached / plain conv1: \d+\.\d{3}", out)
     assert out.startswith("command: ")
     assert "load average at start:" in out and "machine:" in out
     assert "detections per image: stock 5, uni6d 5" in out
