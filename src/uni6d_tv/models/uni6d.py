@@ -583,7 +583,10 @@ _BUILDER_DOC = """Uni6D with a {arch}-FPN backbone, built like torchvision's ``m
     Nothing downloads. ImageNet backbone weights are read from torchvision's file in the local
     torch hub cache (``torch.hub.get_dir()/checkpoints/``, e.g. ``{file}``). conv1's RGB filters
     are copied from them and its extra input channels initialised kaiming-uniform; conv1 stays
-    trainable whatever ``trainable_backbone_layers`` says, because those filters are new.
+    trainable whatever ``trainable_backbone_layers`` says, because those filters are new. With
+    UV or PE channels conv1 is a :class:`~uni6d_tv.models.PositionCachedConv2d` (``nn.Conv2d``'s
+    parameters and state dict), which at inference adds its cached response to those
+    position-only channels instead of convolving them again.
 
     Example::
 
