@@ -12,7 +12,8 @@ softmax score, so that both keep exactly K detections per image (checked) and ru
 and pose branches on the same number of boxes. Both resize to the same ``min_size`` /
 ``max_size``. Reported: the median time of each, their ratio, and the share of Uni6D's time
 spent encoding the input (``encode_rgbd`` + ``network_input``).
-Targets (issue 6): ratio <= 1.10 including encoding; encoding <= 3 % of the time.
+Targets (issue 14): ratio <= 1.05 including encoding (issue 6: 1.10); encoding <= 3 % of the time.
+Also printed: Uni6D's time against the paper's 39 ms a frame (meaningful on a GPU).
 
     python benchmarks/bench_inference.py [--size 640x480] [--repeats 7] [--threads N]
     python benchmarks/bench_inference.py --device cuda --amp --channels-last [--compile]
@@ -41,6 +42,8 @@ from uni6d_tv.models import uni6d_resnet50_fpn, uni6d_resnet18_fpn  # noqa: E402
 
 # below every softmax score, so no detection is dropped for its score
 _SCORE_THRESH = -1.0
+# the paper's Uni6D inference time a frame (Jiang et al., CVPR 2022)
+_PAPER_MS = 39.0
 
 
 def parse_size(text: str):
@@ -130,9 +133,12 @@ def main(argv=None) -> None:
     parser.add_argument("--channels", default="all", help="Uni6D channel spec (default all)")
     parser.add_argument("--arch", choices=("resnet50", "resnet18"), default="resnet50")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--amp", action="store_true", help="autocast float16 (CUDA)")
+    parser.add_argument("--amp", action="store_true", help="autocast: float16 on CUDA, bfloat16 on the CPU")
     parser.add_argument("--channels-last", action="store_true", help="channels_last weights")
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
+    parser.add_argument("--plain-conv1", action="store_true",
+                        help="also time Uni6D with a plain nn.Conv2d as conv1 (the same weights, no cached "
+                        "response to the position channels), alternating with the others")
     args, device = start_run(parser, argv)
     torch.manual_seed(0)
     width, height = args.size
@@ -140,7 +146,7 @@ def main(argv=None) -> None:
     rgb, depth, K = test_image(width, height)
     rgb_host = torch.from_numpy(rgb)
     depth_host = torch.from_numpy(depth)
-    autocast = torch.autocast(device_type=device.type, dtype=torch.float16, enabled=args.amp)
+    autocast = torch.autocast(device_type=device.type, enabled=args.amp)  # the device's dtype: float16 / bfloat16
     timed_input = _TimedNetworkInput(device)
     counts = {}
 
@@ -162,8 +168,24 @@ def main(argv=None) -> None:
         counts.setdefault("uni6d", set()).add(len(out[0]["boxes"]))
         return {"encode_rgbd": encode, "network_input": timed_input.seconds}
 
+    runs = {"stock": run_stock, "uni6d": run_uni6d}
+    if args.plain_conv1:
+        body = models["uni6d"].backbone.body
+        cached = body.conv1
+        plain = nn.Conv2d(cached.in_channels, cached.out_channels, cached.kernel_size, cached.stride, cached.padding,
+                          bias=False)
+        plain.weight = cached.weight
+
+        def run_uni6d_plain_conv1():
+            body.conv1 = plain
+            try:
+                return run_uni6d()
+            finally:
+                body.conv1 = cached
+
+        runs["uni6d_plain_conv1"] = run_uni6d_plain_conv1
     with timed_input:
-        times = alternate({"stock": run_stock, "uni6d": run_uni6d}, args.repeats, args.warmup, device)
+        times = alternate(runs, args.repeats, args.warmup, device)
 
     print(
         f"input {width}x{height}, network at min_size={models['stock'].transform.min_size[0]} "
@@ -192,7 +214,15 @@ def main(argv=None) -> None:
     print(f"{'  of which encode_rgbd':28}{encode_ms:>10.1f}")
     print(f"{'  of which network_input':28}{input_ms:>10.1f}")
     print(f"ratio Uni6D / stock (medians): {uni6d_ms / stock_ms:.3f}   "
-          f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.10)")
+          f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.05)")
+    if args.plain_conv1:
+        plain_ms = median_ms(times["uni6d_plain_conv1"])
+        plain_ratios = [c / p for c, p in zip(times["uni6d"], times["uni6d_plain_conv1"])]
+        print(f"Uni6D with a plain conv1: median {plain_ms:.1f} ms, ratio to stock {plain_ms / stock_ms:.3f}; "
+              f"cached / plain conv1: {uni6d_ms / plain_ms:.3f} (median of per-round ratios "
+              f"{statistics.median(plain_ratios):.3f})")
+    print(f"paper (Uni6D, CVPR 2022, its GPU): 39 ms a frame; here Uni6D {uni6d_ms:.1f} ms ({uni6d_ms / _PAPER_MS:.2f}x), "
+          f"stock {stock_ms:.1f} ms")
     print(f"encoding share of Uni6D time: {100 * (encode_ms + input_ms) / uni6d_ms:.2f} % "
           f"(encode_rgbd {100 * encode_ms / uni6d_ms:.2f} % + network_input {100 * input_ms / uni6d_ms:.2f} %; target <= 3 %)")
     print(f"load average at end: {load_average()}")

@@ -24,8 +24,10 @@ sys.path.insert(0, str(BENCHMARKS))
 def test_bench_inference_prints_ratio_and_encoding_share(capsys):
     import bench_inference
 
-    bench_inference.main(["--size", "64x48", "--arch", "resnet18", "--repeats", "1", "--warmup", "0", "--detections", "5", "--threads", "1"])
+    bench_inference.main(["--size", "64x48", "--arch", "resnet18", "--repeats", "1", "--warmup", "0", "--detections", "5", "--threads", "1",
+                          "--plain-conv1"])
     out = capsys.readouterr().out
+    assert re.search(r"cached / plain conv1: \d+\.\d{3}", out)
     assert out.startswith("command: ")
     assert "load average at start:" in out and "machine:" in out
     assert "detections per image: stock 5, uni6d 5" in out
@@ -83,11 +85,17 @@ def test_ablation_table_only_needs_no_data(tmp_path, capsys):
 
 def test_gpu_check_dry_run(tmp_path):
     completed = subprocess.run(
-        ["bash", str(BENCHMARKS / "gpu_check.sh"), "--dry-run", str(tmp_path / "check")],
-        cwd=REPO, capture_output=True, text=True, timeout=300,
+        ["bash", str(BENCHMARKS / "gpu_check.sh"), "--dry-run", "--minutes", "5", str(tmp_path / "check")],
+        cwd=REPO, capture_output=True, text=True, timeout=600,  # five Python processes on a shared CPU
     )
     assert completed.returncode == 0, completed.stderr[-3000:]
-    assert "ADD-S AUC" in completed.stdout and "ratio Uni6D / stock" in completed.stdout
+    out = completed.stdout
+    assert "ADD-S AUC" in out and "5 minutes" in out and re.search(r"budget \d+ s: 0\.00 minutes of training", out)
+    for variant in ("fp32", "amp", "channels_last", "amp+channels_last"):
+        timing = (tmp_path / "check" / f"inference_{variant}.txt").read_text()
+        assert "ratio Uni6D / stock" in timing and "paper (Uni6D, CVPR 2022, its GPU): 39 ms" in timing
+        assert f"amp={'amp' in variant}, channels_last={'channels_last' in variant}" in timing
+        assert re.search(rf"^{re.escape(variant)}: ratio Uni6D .* paper", out, re.M)
     record = json.loads((tmp_path / "check" / "results.json").read_text())
     assert record["steps"] >= 1 and "add_s_auc" in record["summary"]
 
@@ -101,3 +109,19 @@ def test_bench_bop_metrics_prints_the_scoring_time(capsys):
     assert out.startswith("command: ") and "load average at start:" in out
     assert "split: 2 images 96x72" in out and "8 detections" in out and "AR_VSD" in out
     assert re.search(r"1 scoring process\(es\): \d+\.\d s in all .* CPU time \d+\.\d s; load average after: ", out)
+
+
+def test_gpu_check_refuses_a_bad_minutes_value(tmp_path):
+    completed = subprocess.run(["bash", str(BENCHMARKS / "gpu_check.sh"), "--dry-run", "--minutes", "five"],
+                               cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert completed.returncode == 2 and "--minutes needs a number" in completed.stderr
+
+
+def test_bench_memory_reports_both_modes(capsys):
+    import bench_memory
+
+    bench_memory.main(["--size", "64x48", "--arch", "resnet18", "--batch", "1", "--calls", "1"])
+    out = capsys.readouterr().out
+    assert "peak RSS (VmHWM) during the calls minus RSS (VmRSS) before them" in out
+    for mode in ("inference", "training"):
+        assert re.search(rf"^{mode} +\d+\.\d +\d+\.\d +\d\.\d{{3}}", out, re.M), out
