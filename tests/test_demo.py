@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
@@ -215,8 +216,11 @@ def test_tiny_demo_end_to_end(tmp_path):
     from PIL import Image
 
     width, height = DemoSettings.full().image_size
-    with Image.open(overlays[0]) as picture:  # ground truth | model | baseline, drawn twice the size
-        assert (picture.size, picture.mode) == ((3 * 2 * width + 8, 2 * height), "RGB")
+    with Image.open(overlays[0]) as picture:  # ground truth | model | baseline, drawn twice the size, titled
+        assert picture.mode == "RGB" and picture.size[0] == 3 * 2 * width + 8
+        assert 2 * height + 10 < picture.size[1] < 2 * height + 60
+        title_bar = np.asarray(picture)[: picture.size[1] - 2 * height]
+        assert (title_bar == 255).all(axis=2).any() and (title_bar == 32).all(axis=2).mean() > 0.5
 
     model, spec, checkpoint = load_model(out / "train" / "last.pt", arch_prefix="uni6d")
     assert spec.arch == "uni6d_resnet18_fpn"

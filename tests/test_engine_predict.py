@@ -15,7 +15,16 @@ from torch import nn
 from uni6d_tv import encode_rgbd
 from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, load_model, save_checkpoint
 from uni6d_tv.engine.evaluate import DatasetClasses, evaluate
-from uni6d_tv.engine.overlay import BOX_EDGES, box_corners, draw_poses, frame_rgb, intrinsics_from_frame
+from uni6d_tv.engine.overlay import (
+    BOX_EDGES,
+    box_corners,
+    class_colour,
+    draw_poses,
+    frame_rgb,
+    intrinsics_from_frame,
+    side_by_side,
+    titled_panel,
+)
 from uni6d_tv.engine.predict import (
     PREDICTION_CSV_COLUMNS,
     detection_records,
@@ -158,6 +167,44 @@ def test_draw_poses_draws_the_projected_box_corners():
     assert torch.equal(none, image)
     with pytest.raises(ValueError, match="style"):
         draw_poses(image, prediction, K, style="axes")
+
+
+def _pixels_of(image: torch.Tensor, colour) -> torch.Tensor:
+    return (image == torch.tensor(colour, dtype=torch.uint8)[:, None, None]).all(0)
+
+
+def test_3d_boxes_and_captions_take_the_class_colour():
+    image = torch.zeros(3, 144, 192, dtype=torch.uint8)
+    K_big = torch.tensor([[180.0, 0.0, 95.5], [0.0, 180.0, 71.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    prediction = {**_prediction(2), "labels": torch.tensor([1, 2]), "boxes": torch.tensor([[60.0, 50, 120, 110]] * 2)}
+    del prediction["masks"]
+    points = torch.zeros(3, 20, 3)
+    points[1:] = (torch.rand(2, 20, 3, generator=torch.Generator().manual_seed(0)) - 0.5) * 0.1
+    out = draw_poses(image, prediction, K_big, object_points=points, class_names={1: "box", 2: "can"})
+    R, t = prediction["rotations"][0].double(), prediction["translations"][0].double()
+    u, v = project(transform_points(R, t, box_corners(points[1].double())), K_big).mean(0).round().long().tolist()
+    for label in (1, 2):  # each class's own colour is there (box edges, captions), not white
+        assert _pixels_of(out, class_colour(label)).sum() > 50
+    assert _pixels_of(out, (255, 255, 255)).sum() < _pixels_of(out, class_colour(1)).sum()
+    # the two captions of the same box do not overlap: the second moves off the first
+    caption_rows = [torch.nonzero(_pixels_of(out, class_colour(label)).any(1)).flatten() for label in (1, 2)]
+    assert caption_rows[0].min() != caption_rows[1].min()
+    assert not out[:, v, u].any()  # the box's inside stays clear
+
+
+def test_titled_panels_side_by_side():
+    image = torch.full((3, 60, 80), 128, dtype=torch.uint8)
+    truth, model = titled_panel(image, "ground truth"), titled_panel(image, "Uni6D (abc+icp)")
+    assert truth.shape[0] == 3 and truth.shape[2] == 80 and truth.shape[1] > 60
+    assert truth.shape == model.shape  # one bar height whatever the letters
+    bar = truth[:, : truth.shape[1] - 60]
+    assert _pixels_of(bar, (255, 255, 255)).any() and not torch.equal(bar, model[:, : bar.shape[1]])  # the text
+    assert torch.equal(truth[:, bar.shape[1] :], image)
+    row = side_by_side([truth, model, image], gap=4)
+    assert row.shape == (3, truth.shape[1], 3 * 80 + 8)
+    assert (row[:, 60:, -80:] == 255).all()  # the untitled panel is padded white below
+    with pytest.raises(ValueError, match="uint8"):
+        titled_panel(image.float(), "x")
 
 
 # --- evaluation plumbing -----------------------------------------------------------------------

@@ -1,8 +1,11 @@
 """Pictures of pose predictions: masks, boxes and projected model points or 3D boxes.
 
-Everything is drawn with ``torchvision.utils`` (``draw_segmentation_masks``,
-``draw_keypoints``, ``draw_bounding_boxes``) on a uint8 ``[3, H, W]`` image, in one colour per
-class (``draw_keypoints`` draws the 3D-box edges white, the corners in the class colour).
+Masks, 2D boxes and points are drawn with ``torchvision.utils`` (``draw_segmentation_masks``,
+``draw_bounding_boxes``, ``draw_keypoints``) on a uint8 ``[3, H, W]`` image; the 3D-box edges,
+the captions and the panel titles with PIL, whose lines take a colour and whose default font
+takes a size. Every class has one colour (:func:`class_colour`), in every picture. Captions
+are sized for the image and moved so that they do not overlap (:func:`draw_poses`);
+:func:`titled_panel` puts a title above a picture and :func:`side_by_side` joins panels.
 
 Convention: poses map object to camera, ``x_cam = R x_obj + t`` (metres); pixels are
 ``(u, v) = (column, row)`` with integer centres; ``K`` projects camera points to pixels (see
@@ -12,9 +15,11 @@ Convention: poses map object to camera, ``x_cam = R x_obj + t`` (metres); pixels
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Optional, Union
+from typing import List, Mapping, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
+from PIL import Image, ImageDraw, ImageFont
 from torch import Tensor
 from torchvision.utils import draw_bounding_boxes, draw_keypoints, draw_segmentation_masks
 
@@ -23,11 +28,15 @@ from ..geometry import check_intrinsics, project, transform_points
 
 __all__ = [
     "BOX_EDGES",
+    "class_colour",
+    "caption_font_size",
     "box_corners",
     "intrinsics_from_frame",
     "frame_rgb",
     "draw_poses",
     "draw_frame_poses",
+    "titled_panel",
+    "side_by_side",
     "save_png",
 ]
 
@@ -40,8 +49,58 @@ _PALETTE = [
 ]  # fmt: skip
 
 
-def _colour(label: int):
+def class_colour(label: int) -> Tuple[int, int, int]:
+    """The RGB colour of class ``label`` in every picture (12 distinct colours, then repeating)."""
     return _PALETTE[(int(label) - 1) % len(_PALETTE)]
+
+
+def caption_font_size(height: int) -> int:
+    """The caption font size (pixels) for an image ``height`` pixels high: 1/22 of it, 11 to 28."""
+    return int(min(28, max(11, round(height / 22))))
+
+
+def _font(size: int) -> ImageFont.ImageFont:
+    try:
+        return ImageFont.load_default(size=size)
+    except (TypeError, OSError):  # Pillow < 10.1 or no FreeType: the fixed-size bitmap font
+        return ImageFont.load_default()
+
+
+def _to_pil(image: Tensor) -> Image.Image:
+    return Image.fromarray(image.permute(1, 2, 0).contiguous().numpy())
+
+
+def _from_pil(image: Image.Image) -> Tensor:
+    return torch.from_numpy(np.asarray(image).copy()).permute(2, 0, 1).contiguous()
+
+
+def _text_colour(background: Tuple[int, int, int]) -> Tuple[int, int, int]:
+    luminance = 0.299 * background[0] + 0.587 * background[1] + 0.114 * background[2]
+    return (0, 0, 0) if luminance > 140 else (255, 255, 255)
+
+
+def _overlaps(a: Tuple[float, float, float, float], b: Tuple[float, float, float, float]) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+def _place_captions(
+    boxes: Sequence[Sequence[float]], sizes: Sequence[Tuple[int, int]], width: int, height: int
+) -> List[Tuple[float, float]]:
+    """Top-left corners of captions: above each box if free, else below it, else the first free
+    spot stepping down from the box's top; always inside the image, never on an earlier caption."""
+    placed: List[Tuple[float, float, float, float]] = []
+    corners = []
+    for (x1, y1, _, y2), (w, h) in zip(boxes, sizes):
+        x = float(min(max(x1, 0), max(width - w, 0)))
+        candidates = [y1 - h, y2] + [y1 + k * h for k in range(0, max(1, height // max(h, 1)))]
+        for y in candidates:
+            y = float(min(max(y, 0), max(height - h, 0)))
+            rect = (x, y, x + w, y + h)
+            if not any(_overlaps(rect, other) for other in placed):
+                break
+        placed.append(rect)
+        corners.append((x, y))
+    return corners
 
 
 def box_corners(points: Tensor) -> Tensor:
@@ -113,6 +172,7 @@ def draw_poses(
     mask_threshold: float = 0.5,
     mask_alpha: float = 0.4,
     max_points: int = 300,
+    show_scores: bool = True,
 ) -> Tensor:
     """Draw each detection's mask, box, label and pose on an image.
 
@@ -131,6 +191,11 @@ def draw_poses(
         mask_threshold (float): mask probability threshold.
         mask_alpha (float): mask opacity.
         max_points (int): at most this many points per object in ``"points"`` style.
+        show_scores (bool): add each detection's score to its caption.
+
+    Each caption is drawn in its class colour at :func:`caption_font_size`, above its box
+    where that is free, else below it or further down, never over another caption. 3D boxes
+    are drawn in the class colour too, with lines ``H / 200`` pixels wide (at least 1).
 
     Returns:
         Tensor: ``[3, H, W]`` uint8, a new image.
@@ -143,7 +208,7 @@ def draw_poses(
     keep = prediction["scores"].detach().cpu() >= score_threshold
     labels = prediction["labels"].detach().cpu()[keep].tolist()
     scores = prediction["scores"].detach().cpu()[keep].tolist()
-    colours = [_colour(label) for label in labels]
+    colours = [class_colour(label) for label in labels]
     out = image.clone()
     if not labels:
         return out
@@ -151,6 +216,10 @@ def draw_poses(
         masks = prediction["masks"].detach().cpu()[keep]
         masks = (masks[:, 0] if masks.ndim == 4 else masks) >= mask_threshold
         out = draw_segmentation_masks(out, masks, alpha=mask_alpha, colors=colours)
+    boxes = prediction["boxes"].detach().cpu()[keep]
+    out = draw_bounding_boxes(out, boxes, colors=colours, width=1)
+    line_width = max(1, round(image.shape[-2] / 200))
+    box_edges = []  # (pixels, colour) of each 3D box, drawn with PIL below
     if object_points is not None and "rotations" in prediction:
         rotations = prediction["rotations"].detach().cpu().to(torch.float64)[keep]
         translations = prediction["translations"].detach().cpu().to(torch.float64)[keep]
@@ -159,21 +228,68 @@ def draw_poses(
             if points is None:
                 continue
             if style == "box":
-                points, edges = box_corners(points), BOX_EDGES
+                points = box_corners(points)
             else:
-                step = max(1, points.shape[0] // max_points)
-                points, edges = points[::step], None
+                points = points[:: max(1, points.shape[0] // max_points)]
             camera = transform_points(R, t, points)
             in_front = camera[:, 2] > 1e-6
-            if edges is not None and not bool(in_front.all()):
+            if style == "box" and not bool(in_front.all()):
                 continue  # a box crossing the camera plane cannot be drawn as a projection
             pixels = project(camera[in_front], K).to(torch.float32)
-            out = draw_keypoints(
-                out, pixels[None], connectivity=edges, colors=colour, radius=1, width=1
-            )
-    captions = [f"{(class_names or {}).get(label, label)} {score:.2f}" for label, score in zip(labels, scores)]
-    boxes = prediction["boxes"].detach().cpu()[keep]
-    return draw_bounding_boxes(out, boxes, labels=captions, colors=colours, width=1)
+            out = draw_keypoints(out, pixels[None], colors=colour, radius=1)  # the points, or the box's corners
+            if style == "box":
+                box_edges.append((pixels.tolist(), colour))
+    font = _font(caption_font_size(image.shape[-2]))
+    canvas = _to_pil(out)
+    draw = ImageDraw.Draw(canvas)
+    for pixels, colour in box_edges:
+        for i, j in BOX_EDGES:
+            draw.line((tuple(pixels[i]), tuple(pixels[j])), fill=colour, width=line_width)
+    captions = [str((class_names or {}).get(label, label)) + (f" {score:.2f}" if show_scores else "")
+                for label, score in zip(labels, scores)]  # fmt: skip
+    extents = [draw.textbbox((0, 0), text, font=font) for text in captions]
+    sizes = [(right + 4, bottom + 3) for _, _, right, bottom in extents]
+    corners = _place_captions(boxes.tolist(), sizes, image.shape[-1], image.shape[-2])
+    for text, (x, y), (w, h), colour in zip(captions, corners, sizes, colours):
+        draw.rectangle((x, y, x + w - 1, y + h - 1), fill=colour)
+        draw.text((x + 2, y + 1), text, fill=_text_colour(colour), font=font)
+    return _from_pil(canvas)
+
+
+def titled_panel(image: Tensor, title: str, *, font_size: Optional[int] = None) -> Tensor:
+    """``image`` with a dark bar above it holding ``title`` in white.
+
+    Args:
+        image (Tensor): ``[3, H, W]`` uint8.
+        title (str): the panel's name, e.g. ``"ground truth"`` or ``"Uni6D (rt)"``.
+        font_size (int, optional): default :func:`caption_font_size` of ``H`` plus a quarter.
+
+    Returns:
+        Tensor: ``[3, H + bar, W]`` uint8.
+    """
+    if image.dtype != torch.uint8 or image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"image must be a uint8 [3, H, W] tensor, got {image.dtype} {tuple(image.shape)}")
+    font = _font(font_size or round(1.25 * caption_font_size(image.shape[-2])))
+    # the same height whatever the title's letters, so panels in a row line up
+    bar_height = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), "Ag", font=font)[3] + 8
+    bar = Image.new("RGB", (image.shape[-1], bar_height), (32, 32, 32))
+    ImageDraw.Draw(bar).text((6, 4), title, fill=(255, 255, 255), font=font)
+    return torch.cat([_from_pil(bar), image], dim=1)
+
+
+def side_by_side(panels: Sequence[Tensor], *, gap: int = 4) -> Tensor:
+    """Panels (``[3, H_i, W_i]`` uint8) in a row, top-aligned, ``gap`` white pixels apart; shorter
+    panels are padded white at the bottom."""
+    if not panels:
+        raise ValueError("side_by_side needs at least one panel")
+    height = max(p.shape[-2] for p in panels)
+    row = []
+    for index, panel in enumerate(panels):
+        if index:
+            row.append(torch.full((3, height, gap), 255, dtype=torch.uint8))
+        pad = torch.full((3, height - panel.shape[-2], panel.shape[-1]), 255, dtype=torch.uint8)
+        row.append(torch.cat([panel, pad], dim=1))
+    return torch.cat(row, dim=2)
 
 
 def _points_of(object_points: Union[Tensor, Mapping[int, Tensor]], label: int) -> Optional[Tensor]:

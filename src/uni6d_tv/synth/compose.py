@@ -17,7 +17,7 @@ import numpy as np
 from .objects import ObjectModel
 from .renderer import RaycastRenderer, RenderResult
 from .scene import Scene, SceneConfig, sample_scene
-from .shading import DepthNoise, lambert, noise_image
+from .shading import BACKGROUNDS, DepthNoise, lambert
 
 __all__ = ["SyntheticImage", "ImageSynthesizer", "image_rng"]
 
@@ -78,6 +78,7 @@ class ImageSynthesizer:
         self.scene_config = scene_config
         self.depth_noise = depth_noise
         self._appearance = {obj.obj_id: obj.appearance for obj in self.objects}
+        self._background = BACKGROUNDS[scene_config.background]
         self.renderer = RaycastRenderer({obj.obj_id: obj.mesh for obj in self.objects})
         self._u = np.arange(self.width, dtype=np.float64)
         self._v = np.arange(self.height, dtype=np.float64)
@@ -95,7 +96,7 @@ class ImageSynthesizer:
         depth_clean = self._render_plane(rng, scene, rgb, light, ambient, diffuse)
         background = depth_clean == 0
         if background.any():
-            rgb[background] = noise_image(rng, self.height, self.width)[background]
+            rgb[background] = self._background(rng, self.height, self.width)[background]
         rows, cols = np.nonzero(render.instance >= 0)
         depth_clean[rows, cols] = render.depth[rows, cols]
         instance = render.instance[rows, cols]
@@ -129,7 +130,7 @@ class ImageSynthesizer:
         offset = (R_wc.T @ t_wc)[:2].astype(np.float32)
         zs = z[rows, cols]
         period = np.float32(rng.uniform(0.3, 1.0))  # metres per texture tile
-        texture = noise_image(rng, _PLANE_TEXTURE_SIZE, _PLANE_TEXTURE_SIZE)
+        texture = self._background(rng, _PLANE_TEXTURE_SIZE, _PLANE_TEXTURE_SIZE)
         texels = []
         for axis in range(2):
             world = zs * (to_world[axis, 0] * cols + to_world[axis, 1] * rows + to_world[axis, 2]) - offset[axis]

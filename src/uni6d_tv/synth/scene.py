@@ -13,6 +13,7 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from .objects import ObjectModel
+from .shading import BACKGROUNDS
 
 __all__ = ["SceneConfig", "Scene", "look_at", "default_intrinsics", "sample_scene"]
 
@@ -31,6 +32,10 @@ class SceneConfig:
         focal (float): focal length as a multiple of the image width (0.9: a 58 degree field of view).
         random_intrinsics (bool): scale the focal length by up to +-20 % and move the
             principal point by up to 3 % of the image size.
+        background (str): the texture of the ground plane and of what lies beyond it, a key
+            of :data:`~uni6d_tv.synth.shading.BACKGROUNDS`: ``"desaturated"`` (nearly grey,
+            finer than the objects' patterns, so that objects stand out) or ``"noise"``
+            (smooth noise between two random colours, as saturated as the objects).
     """
 
     objects_per_image: Tuple[int, int] = (3, 6)
@@ -40,8 +45,11 @@ class SceneConfig:
     spread: float = 0.18
     focal: float = 0.9
     random_intrinsics: bool = False
+    background: str = "desaturated"
 
     def __post_init__(self):
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"background must be one of {sorted(BACKGROUNDS)}, got {self.background!r}")
         low, high = self.objects_per_image
         if not 1 <= low <= high:
             raise ValueError(f"objects_per_image must be (min, max) with 1 <= min <= max, got {self.objects_per_image}")

@@ -13,23 +13,35 @@ from typing import Optional
 import cv2
 import numpy as np
 
-__all__ = ["Appearance", "lambert", "smooth_noise", "noise_image", "DepthNoise"]
+# the pattern's blend sharpness: tanh(6 s) turns the smooth sum of cosines into two tones with
+# soft edges, which read as markings rather than as shading
+_PATTERN_GAIN = 6.0
+
+__all__ = ["Appearance", "lambert", "smooth_noise", "noise_image", "desaturated_image", "BACKGROUNDS", "DepthNoise"]
 
 
 @dataclass
 class Appearance:
-    """How an object's surface is coloured: a flat colour, per-vertex colours or a UV texture.
+    """How an object's surface is coloured: a flat colour, per-vertex colours, a UV texture or
+    a procedural pattern of the object-frame position.
 
-    Build one with :meth:`flat`, :meth:`vertex_colored` or :meth:`textured`.
+    Build one with :meth:`flat`, :meth:`vertex_colored`, :meth:`textured` or :meth:`procedural`.
 
     Attributes:
-        kind (str): ``"flat"``, ``"vertex"`` or ``"texture"``.
+        kind (str): ``"flat"``, ``"vertex"``, ``"texture"`` or ``"procedural"``.
         color (ndarray, optional): ``[3]`` uint8, for ``"flat"``.
         face_colors (ndarray, optional): ``[F, 3, 3]`` uint8 colour of each face's three
             vertices, for ``"vertex"``.
         texture (ndarray, optional): ``[h, w, 3]`` uint8 image, for ``"texture"``.
         face_uv (ndarray, optional): ``[F, 3, 2]`` float32 UV of each face's three vertices,
             for ``"texture"``; ``(0, 0)`` is the image's bottom-left corner (OBJ convention).
+        face_points (ndarray, optional): ``[F, 3, 3]`` float32 object-frame position (metres)
+            of each face's three vertices, for ``"procedural"``.
+        wave_vectors (ndarray, optional): ``[K, 3]`` float32 spatial frequencies (cycles per
+            metre) of the pattern's cosines, for ``"procedural"``.
+        phases (ndarray, optional): ``[K]`` float32 phases of those cosines (radians).
+        palette (ndarray, optional): ``[2, 3]`` uint8 dark and light colour the pattern
+            blends, for ``"procedural"``.
     """
 
     kind: str
@@ -37,6 +49,10 @@ class Appearance:
     face_colors: Optional[np.ndarray] = None
     texture: Optional[np.ndarray] = None
     face_uv: Optional[np.ndarray] = None
+    face_points: Optional[np.ndarray] = None
+    wave_vectors: Optional[np.ndarray] = None
+    phases: Optional[np.ndarray] = None
+    palette: Optional[np.ndarray] = None
 
     @classmethod
     def flat(cls, color) -> "Appearance":
@@ -57,6 +73,43 @@ class Appearance:
             raise ValueError(f"face_uv must be [F, 3, 2], got shape {face_uv.shape}")
         return cls("texture", texture=texture, face_uv=np.asarray(face_uv, dtype=np.float32))
 
+    @classmethod
+    def procedural(
+        cls, face_points: np.ndarray, color, *, seed: int, size: float, cycles: float = 1.0, waves: int = 3
+    ) -> "Appearance":
+        """A smooth two-tone pattern of the object-frame position, so the object's sides differ.
+
+        The light tone is ``color`` lightened, the dark tone ``color`` darkened, so the hue
+        still names the class; the blend weight is ``0.5 + 0.5 tanh(6 s)`` where ``s`` is the
+        mean of ``waves`` cosines of ``x_obj`` along random directions, each with ``cycles``
+        periods over ``size`` metres. Low ``cycles`` give a few large patches per object.
+
+        Args:
+            face_points (ndarray): ``[F, 3, 3]`` object-frame vertex positions of each face, metres.
+            color: the object's RGB colour (3 uint8).
+            seed (int): the pattern's seed, e.g. the object id: the same seed, the same pattern.
+            size (float): the object's size, metres (e.g. its bounding-box diagonal).
+            cycles (float): periods of each cosine over ``size``.
+            waves (int): cosines summed.
+        """
+        face_points = np.asarray(face_points, dtype=np.float32)
+        if face_points.ndim != 3 or face_points.shape[1:] != (3, 3):
+            raise ValueError(f"face_points must be [F, 3, 3], got shape {face_points.shape}")
+        if size <= 0 or cycles <= 0 or waves < 1:
+            raise ValueError(f"size and cycles must be positive and waves >= 1, got {size}, {cycles}, {waves}")
+        rng = np.random.default_rng(seed)
+        directions = rng.standard_normal((waves, 3))
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        color = np.asarray(color, dtype=np.float32).reshape(3)
+        palette = np.stack((0.3 * color, color + 0.45 * (255.0 - color)))
+        return cls(
+            "procedural",
+            face_points=face_points,
+            wave_vectors=(directions * (cycles / size)).astype(np.float32),
+            phases=rng.uniform(0.0, 2 * np.pi, waves).astype(np.float32),
+            palette=np.round(palette).astype(np.uint8),
+        )
+
     def albedo(self, face_index: np.ndarray, barycentrics: np.ndarray) -> np.ndarray:
         """Surface colour at hit points.
 
@@ -72,12 +125,30 @@ class Appearance:
         if self.kind == "vertex":
             corners = self.face_colors[face_index].astype(np.float32)
             return np.einsum("mk,mkc->mc", barycentrics, corners) / 255.0
+        if self.kind == "procedural":
+            return self.pattern_color(np.einsum("mk,mkc->mc", barycentrics, self.face_points[face_index]))
         uv = np.einsum("mk,mkc->mc", barycentrics, self.face_uv[face_index])
         height, width = self.texture.shape[:2]
         # nearest texel, wrapping like a repeating texture
         col = (np.mod(uv[:, 0], 1.0) * width).astype(np.int64).clip(0, width - 1)
         row = ((1.0 - np.mod(uv[:, 1], 1.0)) * height).astype(np.int64).clip(0, height - 1)
         return self.texture[row, col].astype(np.float32) / 255.0
+
+    def pattern_color(self, points: np.ndarray) -> np.ndarray:
+        """A ``"procedural"`` appearance's colour at object-frame points.
+
+        Args:
+            points (ndarray): ``[M, 3]`` object-frame points, metres.
+
+        Returns:
+            ndarray: ``[M, 3]`` float32 RGB in [0, 1].
+        """
+        if self.kind != "procedural":
+            raise ValueError(f"pattern_color needs a 'procedural' appearance, this one is {self.kind!r}")
+        waves = np.cos(2 * np.pi * np.asarray(points, dtype=np.float32) @ self.wave_vectors.T + self.phases).mean(axis=1)
+        weight = (0.5 + 0.5 * np.tanh(_PATTERN_GAIN * waves))[:, None].astype(np.float32)
+        dark, light = self.palette.astype(np.float32) / 255.0
+        return dark + (light - dark) * weight
 
     def vertex_colors(self, faces: np.ndarray, num_vertices: int) -> np.ndarray:
         """``[V, 3]`` uint8 colour per vertex (textures sampled at the vertices' UVs), for export."""
@@ -134,6 +205,27 @@ def noise_image(rng: np.random.Generator, height: int, width: int) -> np.ndarray
     blend = smooth_noise(rng, height, width)[..., None]
     grain = rng.standard_normal((height, width, 1), dtype=np.float32) * np.float32(0.03)
     return np.clip(low + (high - low) * blend + grain, 0.0, 1.0)
+
+
+def desaturated_image(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """A random background unlike the objects' patterns: nearly grey, and finer grained.
+
+    Grey-level value noise on grids of 9, 27 and 81 cells (finer than the objects' few
+    patches), tinted towards a random colour by at most 25 %, plus fine grain.
+
+    Returns:
+        ndarray: ``[height, width, 3]`` float32 RGB in [0, 1].
+    """
+    low, high = np.sort(rng.uniform(0.15, 0.85, 2)).astype(np.float32)
+    grey = (low + (high - low) * smooth_noise(rng, height, width, cells=(9, 27, 81)))[..., None]
+    tint = rng.random(3, dtype=np.float32)
+    saturation = np.float32(rng.uniform(0.0, 0.25))
+    grain = rng.standard_normal((height, width, 1), dtype=np.float32) * np.float32(0.04)
+    return np.clip(grey * (1 - saturation + saturation * 2 * tint) + grain, 0.0, 1.0)
+
+
+#: Background generators by name, for :class:`~uni6d_tv.synth.scene.SceneConfig`'s ``background``.
+BACKGROUNDS = {"desaturated": desaturated_image, "noise": noise_image}
 
 
 @dataclass(frozen=True)
