@@ -2,8 +2,10 @@
 
 :mod:`~uni6d_tv.synth.renderer` ray-casts depth, instance ids and object coordinates of meshes
 at given poses. Around it: :mod:`~uni6d_tv.synth.objects` (built-in YCB or procedural objects,
-mesh folders), :mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras),
-:mod:`~uni6d_tv.synth.shading` (textures, Lambert shading, backgrounds, depth noise),
+mesh folders), :mod:`~uni6d_tv.synth.symmetry` (the symmetries a mesh has, as BOP entries),
+:mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras),
+:mod:`~uni6d_tv.synth.shading` (textures, procedural patterns, Lambert shading, backgrounds,
+depth noise),
 :mod:`~uni6d_tv.synth.compose` (one image with its labels), :mod:`~uni6d_tv.synth.bop_writer`
 (the BOP layout) and :mod:`~uni6d_tv.synth.generate` (the multi-process driver behind
 ``uni6d synth``).
