@@ -244,9 +244,8 @@ def test_backgrounds_are_checked_and_unlike_the_patterns():
 # --- symmetries --------------------------------------------------------------------------------
 
 
-def _assert_symmetries_hold(mesh: trimesh.Trimesh, discrete, continuous, name: str):
+def _assert_symmetries_hold(mesh: trimesh.Trimesh, discrete, continuous, diameter: float, name: str):
     """Each symmetry as the BOP reader parsed it maps the mesh onto itself within 1 % of its diameter."""
-    diameter = float(np.linalg.norm(mesh.extents))
     for T in np.asarray(discrete, dtype=np.float64):
         assert symmetry_error(mesh, T[:3, :3], T[:3, 3]) <= 0.01 * diameter, name
     for axis, offset in continuous:
@@ -283,10 +282,13 @@ def test_ycb_symmetric_objects_are_written_symmetric(tmp_path):
     assert symmetric == set(YCBV_SYMMETRIC_NAMES)  # ADD-S without --symmetric-obj-ids
     for obj in objects:
         model = models[obj.obj_id]
-        _assert_symmetries_hold(obj.mesh, model.symmetries_discrete, model.symmetries_continuous, obj.name)
-    # the set is configurable: BOP's list adds e.g. the mug
-    [mug] = ycb_objects(["025_mug"], symmetric_names=["025_mug"])
-    assert "symmetries_continuous" in mug.symmetries or "symmetries_discrete" in mug.symmetries
+        _assert_symmetries_hold(obj.mesh, model.symmetries_discrete, model.symmetries_continuous, model.diameter, obj.name)
+    # the set is configurable (BOP's list differs); a listed object without a symmetry is reported
+    [can] = ycb_objects(["005_tomato_soup_can"], symmetric_names=["005_tomato_soup_can"])
+    assert len(can.symmetries["symmetries_continuous"]) == 1
+    with pytest.warns(UserWarning, match="025_mug is listed as symmetric but no rotation"):
+        [mug] = ycb_objects(["025_mug"], symmetric_names=["025_mug"])  # its handle breaks the symmetry
+    assert mug.symmetries == {}
 
 
 @pytest.mark.skipif(not (SHARED / "ycbv" / "models").is_dir(), reason="needs ../shared/data/ycbv/models")
@@ -296,4 +298,4 @@ def test_ycbv_models_folder_symmetries(tmp_path):
     assert [models[o.obj_id].symmetric for o in objects] == [False, True, True, True, True, True]
     for obj in objects:
         model = models[obj.obj_id]
-        _assert_symmetries_hold(obj.mesh, model.symmetries_discrete, model.symmetries_continuous, obj.name)
+        _assert_symmetries_hold(obj.mesh, model.symmetries_discrete, model.symmetries_continuous, model.diameter, obj.name)

@@ -1,12 +1,12 @@
 """Symmetries of a mesh, found by testing candidate rotations, and their BOP ``models_info`` entries.
 
 A candidate rotation about an axis through the surface's centroid is a symmetry when it maps
-the surface onto itself: the mean distance from the moved surface samples to the nearest
-surface sample stays within ``tolerance`` of the diameter. Candidate axes are the surface's
-principal axes and the frame's own x, y, z. About each axis the search tries a continuous
-symmetry (every tested angle passes), else the largest discrete order n of 2-8 whose 360/n
-degrees passes; the discrete ones found are closed into their group, and each group element
-is checked again.
+the surface onto itself: the mean distance from the moved surface points to the surface stays
+within ``tolerance`` of the diameter. Candidate axes are the surface's principal axes and the
+frame's own x, y, z. About each axis the search tries a continuous symmetry (every tested
+angle passes), else the largest discrete order n of 2-8 whose 360/n degrees passes, on a
+quick nearest-sample distance; the discrete ones found are closed into their group, and
+every entry written passes the exact distance (:func:`symmetry_error`).
 
 The entries are what :func:`uni6d_tv.datasets.object_models.load_bop_models` reads:
 ``symmetries_discrete`` as flattened row-major 4x4 matrices ``[R | t]`` with ``t`` in mm,
@@ -22,6 +22,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import pdist
 
 __all__ = ["bop_discrete", "bop_continuous", "symmetry_error", "find_symmetries"]
 
@@ -70,14 +71,23 @@ def symmetry_error(mesh: trimesh.Trimesh, R: np.ndarray, t: np.ndarray, *, num_p
     Each moved point's distance is the exact point-triangle distance to the nearest of the
     ``_NEAREST_FACES`` triangles whose centroids are closest to it.
     """
-    points = _surface_samples(mesh, num_points, seed) @ np.asarray(R).T + np.asarray(t)
-    triangles = np.asarray(mesh.triangles, dtype=np.float64)
-    count = min(_NEAREST_FACES, len(triangles))
-    _, faces = cKDTree(triangles.mean(axis=1)).query(points, k=count)
-    faces = faces.reshape(len(points), count)
-    closest = trimesh.triangles.closest_point(triangles[faces.ravel()], np.repeat(points, count, axis=0))
-    distance = np.linalg.norm(closest - np.repeat(points, count, axis=0), axis=1).reshape(len(points), count)
-    return float(distance.min(axis=1).mean())
+    return _SurfaceDistance(mesh)(_surface_samples(mesh, num_points, seed) @ np.asarray(R).T + np.asarray(t))
+
+
+class _SurfaceDistance:
+    """Mean exact distance from points to a mesh's surface, through a tree of its triangles' centroids."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self.triangles = np.asarray(mesh.triangles, dtype=np.float64)
+        self.tree = cKDTree(self.triangles.mean(axis=1))
+        self.count = min(_NEAREST_FACES, len(self.triangles))
+
+    def __call__(self, points: np.ndarray) -> float:
+        _, faces = self.tree.query(points, k=self.count)
+        repeated = np.repeat(points, self.count, axis=0)
+        closest = trimesh.triangles.closest_point(self.triangles[faces.reshape(-1)], repeated)
+        distance = np.linalg.norm(closest - repeated, axis=1).reshape(len(points), self.count)
+        return float(distance.min(axis=1).mean())
 
 
 def _close_group(rotations: List[np.ndarray], limit: int = 64) -> List[np.ndarray]:
@@ -99,9 +109,10 @@ def find_symmetries(
 
     Args:
         mesh (trimesh.Trimesh): the object in its frame, metres.
-        tolerance (float): a rotation is a symmetry when the mean nearest-sample distance of
-            the moved samples stays within this fraction of the diameter (above the floor that
-            the identity itself gives, which comes from the sampling).
+        tolerance (float): a rotation is a symmetry when the moved surface lies within this
+            fraction of the diameter (the largest distance between two vertices) of the
+            surface on average; the quick search subtracts the floor that the identity itself
+            gives, which comes from the sampling.
         num_points (int): surface samples moved by each candidate; 10 times as many form the
             reference.
         seed (int): sampling seed.
@@ -114,12 +125,22 @@ def find_symmetries(
     moved = _surface_samples(mesh, num_points, seed + 1)
     tree = cKDTree(reference)
     centre = reference.mean(axis=0)
-    diameter = float(np.linalg.norm(reference.max(0) - reference.min(0)))
+    hull = mesh.convex_hull.vertices if len(mesh.vertices) > 4 else mesh.vertices
+    diameter = float(pdist(np.asarray(hull, dtype=np.float64)).max())
     floor = float(tree.query(moved)[0].mean())
 
+    # distances beyond the bound are cut to it: far points end the tree search early, and
+    # a candidate that passes on cut distances is checked exactly by holds()
+    bound = 10.0 * tolerance * diameter
+
     def passes(R: np.ndarray) -> bool:
-        distance, _ = tree.query((moved - centre) @ R.T + centre)
-        return float(distance.mean()) - floor <= tolerance * diameter
+        distance, _ = tree.query((moved - centre) @ R.T + centre, distance_upper_bound=bound)
+        return float(np.minimum(distance, bound).mean()) - floor <= tolerance * diameter
+
+    surface_distance, checked = _SurfaceDistance(mesh), moved[:: max(1, num_points // 500)]
+
+    def holds(R: np.ndarray) -> bool:
+        return surface_distance((checked - centre) @ R.T + centre) <= tolerance * diameter
 
     _, principal = np.linalg.eigh(np.cov((reference - centre).T))
     axes: List[np.ndarray] = []
@@ -130,7 +151,8 @@ def find_symmetries(
     continuous, generators = [], []
     for axis in axes:
         if all(passes(_axis_rotation(axis, angle)) for angle in _CONTINUOUS_ANGLES):
-            continuous.append(axis)
+            if all(holds(_axis_rotation(axis, angle)) for angle in _CONTINUOUS_ANGLES[::2]):
+                continuous.append(axis)
             continue
         for order in _DISCRETE_ORDERS:
             R = _axis_rotation(axis, 360.0 / order)
@@ -140,7 +162,7 @@ def find_symmetries(
     info: Dict[str, list] = {}
     if continuous:
         info["symmetries_continuous"] = [bop_continuous(axis, centre) for axis in continuous]
-    discrete = [R for R in _close_group(generators) if passes(R)]
+    discrete = [R for R in _close_group(generators) if holds(R)]
     if continuous:  # rotations about the continuous axis itself are already covered
         discrete = [R for R in discrete if abs(float(_rotation_axis(R) @ continuous[0])) < _AXIS_DUPLICATE_COS]
     if discrete:
