@@ -4,7 +4,7 @@ Masks, 2D boxes and points are drawn with ``torchvision.utils`` (``draw_segmenta
 ``draw_bounding_boxes``, ``draw_keypoints``) on a uint8 ``[3, H, W]`` image; the 3D-box edges,
 the captions and the panel titles with PIL, whose lines take a colour and whose default font
 takes a size. Every class has one colour (:func:`class_colour`), in every picture. Captions
-are sized for the image and moved so that they do not overlap (:func:`draw_poses`);
+are sized for the image and moved off each other (:func:`draw_poses`);
 :func:`titled_panel` puts a title above a picture and :func:`side_by_side` joins panels.
 
 Convention: poses map object to camera, ``x_cam = R x_obj + t`` (metres); pixels are
@@ -87,7 +87,8 @@ def _place_captions(
     boxes: Sequence[Sequence[float]], sizes: Sequence[Tuple[int, int]], width: int, height: int
 ) -> List[Tuple[float, float]]:
     """Top-left corners of captions: above each box if free, else below it, else the first free
-    spot stepping down from the box's top; always inside the image, never on an earlier caption."""
+    spot stepping down from the box's top; always inside the image, off the earlier captions
+    unless no spot in that column is free (then the last one tried)."""
     placed: List[Tuple[float, float, float, float]] = []
     corners = []
     for (x1, y1, _, y2), (w, h) in zip(boxes, sizes):
@@ -194,7 +195,8 @@ def draw_poses(
         show_scores (bool): add each detection's score to its caption.
 
     Each caption is drawn in its class colour at :func:`caption_font_size`, above its box
-    where that is free, else below it or further down, never over another caption. 3D boxes
+    where that is free, else below it or further down, off the other captions wherever the
+    image has room for it. 3D boxes
     are drawn in the class colour too, with lines ``H / 200`` pixels wide (at least 1).
 
     Returns:
