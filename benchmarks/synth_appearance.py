@@ -38,7 +38,8 @@ def features(rgb: np.ndarray) -> np.ndarray:
 
 
 def measure(objects, background: str, images: int, size) -> dict:
-    synthesizer = ImageSynthesizer(objects, size, seed=0, scene_config=SceneConfig(objects_per_image=(2, 4), background=background))
+    config = SceneConfig(objects_per_image=(2, 4), background=background)
+    synthesizer = ImageSynthesizer(objects, size, seed=0, scene_config=config)
     object_features, background_features, spreads = [], [], []
     for index in range(images):
         image = synthesizer(index)

@@ -264,7 +264,8 @@ def test_find_symmetries_on_shapes():
     [axis] = [c["axis"] for c in found["symmetries_continuous"]]
     assert abs(axis[2]) > 0.999
     assert found["symmetries_discrete"]  # the flips across its axis
-    block = trimesh.creation.box(extents=(0.06, 0.05, 0.08), transform=trimesh.transformations.translation_matrix([0.07, 0.03, 0.1]))
+    corner = trimesh.transformations.translation_matrix([0.07, 0.03, 0.1])
+    block = trimesh.creation.box(extents=(0.06, 0.05, 0.08), transform=corner)
     bumped = trimesh.util.concatenate([box, block])  # a block on one corner breaks every symmetry
     assert find_symmetries(bumped) == {}
 
@@ -282,7 +283,8 @@ def test_ycb_symmetric_objects_are_written_symmetric(tmp_path):
     assert symmetric == set(YCBV_SYMMETRIC_NAMES)  # ADD-S without --symmetric-obj-ids
     for obj in objects:
         model = models[obj.obj_id]
-        _assert_symmetries_hold(obj.mesh, model.symmetries_discrete, model.symmetries_continuous, model.diameter, obj.name)
+        discrete, continuous = model.symmetries_discrete, model.symmetries_continuous
+        _assert_symmetries_hold(obj.mesh, discrete, continuous, model.diameter, obj.name)
     # the set is configurable (BOP's list differs); a listed object without a symmetry is reported
     [can] = ycb_objects(["005_tomato_soup_can"], symmetric_names=["005_tomato_soup_can"])
     assert len(can.symmetries["symmetries_continuous"]) == 1
@@ -298,4 +300,5 @@ def test_ycbv_models_folder_symmetries(tmp_path):
     assert [models[o.obj_id].symmetric for o in objects] == [False, True, True, True, True, True]
     for obj in objects:
         model = models[obj.obj_id]
-        _assert_symmetries_hold(obj.mesh, model.symmetries_discrete, model.symmetries_continuous, model.diameter, obj.name)
+        discrete, continuous = model.symmetries_discrete, model.symmetries_continuous
+        _assert_symmetries_hold(obj.mesh, discrete, continuous, model.diameter, obj.name)

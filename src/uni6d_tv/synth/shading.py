@@ -145,7 +145,8 @@ class Appearance:
         """
         if self.kind != "procedural":
             raise ValueError(f"pattern_color needs a 'procedural' appearance, this one is {self.kind!r}")
-        waves = np.cos(2 * np.pi * np.asarray(points, dtype=np.float32) @ self.wave_vectors.T + self.phases).mean(axis=1)
+        phase = 2 * np.pi * np.asarray(points, dtype=np.float32) @ self.wave_vectors.T + self.phases
+        waves = np.cos(phase).mean(axis=1)
         weight = (0.5 + 0.5 * np.tanh(_PATTERN_GAIN * waves))[:, None].astype(np.float32)
         dark, light = self.palette.astype(np.float32) / 255.0
         return dark + (light - dark) * weight

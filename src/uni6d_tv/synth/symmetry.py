@@ -44,7 +44,10 @@ def bop_continuous(axis: Sequence[float], offset: Sequence[float] = (0.0, 0.0, 0
     """A BOP ``symmetries_continuous`` entry: a unit ``axis`` and a point ``offset`` on it (metres)."""
     axis = np.asarray(axis, dtype=np.float64)
     axis = axis / np.linalg.norm(axis)
-    return {"axis": [round(float(a), 12) + 0.0 for a in axis], "offset": [round(float(o) * 1000.0, 9) + 0.0 for o in offset]}
+    return {
+        "axis": [round(float(a), 12) + 0.0 for a in axis],
+        "offset": [round(float(o) * 1000.0, 9) + 0.0 for o in offset],
+    }
 
 
 def _axis_rotation(axis: np.ndarray, angle_deg: float) -> np.ndarray:
@@ -64,7 +67,9 @@ def _surface_samples(mesh: trimesh.Trimesh, count: int, seed: int) -> np.ndarray
     return corners[:, 0] + a * (corners[:, 1] - corners[:, 0]) + b * (corners[:, 2] - corners[:, 0])
 
 
-def symmetry_error(mesh: trimesh.Trimesh, R: np.ndarray, t: np.ndarray, *, num_points: int = 500, seed: int = 0) -> float:
+def symmetry_error(
+    mesh: trimesh.Trimesh, R: np.ndarray, t: np.ndarray, *, num_points: int = 500, seed: int = 0
+) -> float:
     """Mean distance (metres) from the mesh's surface points moved by ``x -> R x + t`` to the
     mesh's surface: 0 for a symmetry of the mesh.
 
