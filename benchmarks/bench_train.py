@@ -11,7 +11,7 @@ One batch of synthetic scenes (rendered by ``uni6d_tv.synth`` and read back thro
 
 each step being forward, ``sum(losses).backward()`` and an SGD step, both models at the same
 ``min_size`` / ``max_size`` and thread count. Reported: the median step time of each and their
-ratio. Target (issue 6): ratio <= 1.25.
+ratio. Target (issue 14): ratio <= 1.15 (issue 6: 1.25).
 
     python benchmarks/bench_train.py [--size 640x480] [--batch 2] [--repeats 5] [--arch resnet50]
 """
@@ -148,7 +148,7 @@ def main(argv=None) -> None:
         print(f"{label:26}{median_ms(values):>10.1f}{1e3 * min(values):>9.1f}{1e3 * max(values):>9.1f}")
     ratios = [u / s for s, u in zip(times["stock"], times["uni6d"])]
     print(f"ratio Uni6D / stock (medians): {median_ms(times['uni6d']) / median_ms(times['stock']):.3f}   "
-          f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.25)")
+          f"(median of per-round ratios {statistics.median(ratios):.3f}; target <= 1.15)")
     print(f"load average at end: {load_average()}")
 
 
