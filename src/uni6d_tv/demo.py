@@ -32,8 +32,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from .datasets import BOPDataset
 from .engine import ModelSpec, TrainConfig, check_writable_dir, collate_fn, fit
-from .engine.cli_common import add_command_parser, json_object, positive_int
-from .engine.evaluate import DatasetClasses, pose_evaluator
+from .engine.cli_common import add_command_parser, add_pose_source_argument, json_object, positive_int
+from .engine.evaluate import DatasetClasses, PoseSourceComparison, pose_evaluator, pose_source_table, time_pose_sources
 from .engine.overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png
 from .frame import ChannelConfig
 from .geometry import backproject
@@ -313,6 +313,10 @@ class DemoResult:
         seconds (dict[str, float]): wall time of each stage and in total.
         learned (bool): whether the model's ADD-S AUC beats the baseline's.
         report_text (str): the printed results.
+        pose_source (str): the model's pose source, whose numbers ``model`` holds.
+        pose_sources (dict[str, dict[str, float]]): every pose source's headline numbers on
+            the same detections, with ``ms_added`` (ms per image over the RT head, measured)
+            and ``fallbacks``.
     """
 
     out_dir: Path
@@ -324,6 +328,8 @@ class DemoResult:
     seconds: Dict[str, float]
     learned: bool
     report_text: str = field(repr=False, default="")
+    pose_source: str = "rt"
+    pose_sources: Dict[str, Dict[str, float]] = field(default_factory=dict)
 
 
 def _outputs(out_dir: Path) -> Dict[str, Path]:
@@ -375,6 +381,7 @@ def run_demo(
     device: str = "cpu",
     overwrite: bool = False,
     progress: bool = True,
+    pose_source: Optional[str] = None,
 ) -> DemoResult:
     """Synthesise, train, evaluate against the baseline, and write the results.
 
@@ -392,6 +399,9 @@ def run_demo(
         device (str): where the model trains and runs (``"cpu"``, ``"cuda"``, ...).
         overwrite (bool): replace the outputs of an earlier demo in ``out_dir``.
         progress (bool): report each stage and show progress bars on stderr.
+        pose_source (str, optional): the trained model's pose source (``"rt"``, ``"abc"``,
+            ``"rt+icp"``, ``"abc+icp"``, ``"auto"``); default the model's. Every source is
+            scored either way.
 
     Returns:
         DemoResult: the numbers and the paths.
@@ -488,6 +498,8 @@ def run_demo(
         metadata={"class_names": class_names, "obj_ids": {v: k for k, v in label_map.items()}},
     )
     seconds["train"] = time.perf_counter() - phase
+    if pose_source is not None:
+        model.pose_source = pose_source
 
     # 3. evaluation of the model and of the baseline on the same detections
     _log(f"[3/4] evaluating on {len(test_data)} held-out images", progress)
@@ -512,6 +524,11 @@ def run_demo(
         coco=scores["coco"],
         seconds=seconds,
         learned=scores["model"].pooled.add_s_auc > scores["baseline"].pooled.add_s_auc,
+        pose_source=model.pose_source,
+        pose_sources={
+            row.source: {**row.report.summary(), "ms_added": row.ms_added, "fallbacks": row.fallbacks}
+            for row in scores["pose_sources"]
+        },
     )
     result.report_text = _write_reports(result, scores, settings, fit_result, source, len(test_data), seed)
     return result
@@ -522,6 +539,10 @@ def run_demo(
 
 def _plain_target(target: Mapping[str, Any]) -> Dict[str, Any]:
     return {k: (v.as_subclass(Tensor) if isinstance(v, Tensor) else v) for k, v in target.items()}
+
+
+# batches of test images the pose sources are timed on (each source runs on them 4 times)
+_TIMING_BATCHES = 2
 
 
 @torch.no_grad()
@@ -536,7 +557,11 @@ def _evaluate(
     device: str,
     seed: int,
 ) -> Dict[str, Any]:
-    """Pose reports of the model and the baseline, COCO statistics and BOP results, in one pass.
+    """Pose reports of the model, of each of its pose sources and of the baseline, COCO
+    statistics and BOP results.
+
+    One pass with the model's pose source, and one with every source's candidate on the same
+    detections; the time each source adds is measured on the first test batches.
 
     The metrics use ``settings.eval_points`` mesh vertices per object, drawn with ``seed``,
     which keeps exact ADD-S cheap on the CPU.
@@ -549,6 +574,8 @@ def _evaluate(
     }
     classes = replace(classes, eval_points=eval_points, names=dict(class_names))
     model_poses, baseline_poses = pose_evaluator(classes), pose_evaluator(classes)
+    comparison = PoseSourceComparison(classes)
+    timing_batches: List[List[Tensor]] = []
     coco = CocoEvaluator(iou_types=("bbox", "segm"))
     bop_results: List[Any] = []
     kept_outputs: List[Dict[str, Tensor]] = []
@@ -561,6 +588,12 @@ def _evaluate(
         elapsed = (time.perf_counter() - started) / len(frames)
         outputs = [{k: v.cpu() for k, v in out.items()} for out in outputs]
         targets = [_plain_target(t) for t in targets]
+        model.return_pose_candidates = True
+        candidates = model([frame.to(device) for frame in frames])
+        model.return_pose_candidates = False
+        comparison.update([{k: v.cpu() for k, v in out.items()} for out in candidates], targets)
+        if len(timing_batches) < _TIMING_BATCHES:
+            timing_batches.append([frame.to(device) for frame in frames])
         baseline_outputs = [baseline(out, intrinsics_from_frame(frame)) for out, frame in zip(outputs, frames)]
         model_poses.update(outputs, targets)
         baseline_poses.update(baseline_outputs, targets)
@@ -573,6 +606,7 @@ def _evaluate(
         kept_outputs += outputs[: max(0, settings.num_overlays - len(kept_outputs))]
     return {
         "model": model_poses.compute(),
+        "pose_sources": comparison.compute(time_pose_sources(model, timing_batches)),
         "baseline": baseline_poses.compute(),
         "coco": coco.compute(),
         "bop_results": bop_results,
@@ -670,8 +704,30 @@ def _comparison_rows(result: DemoResult) -> List[Tuple[str, str, str]]:
     return rows
 
 
+def _best_source_line(result: DemoResult) -> str:
+    """The best pose source (by ADD(S) AUC, then ADD-S AUC) against the baseline."""
+    if not result.pose_sources:
+        return ""
+    best = max(result.pose_sources, key=lambda s: (result.pose_sources[s]["add_or_add_s_auc"], result.pose_sources[s]["add_s_auc"]))
+    scores, baseline = result.pose_sources[best], result.baseline
+    parts = [
+        f"{name} {100 * scores[key]:.2f} vs {100 * baseline[key]:.2f}"
+        for name, key in (("ADD-S AUC", "add_s_auc"), ("ADD(S) AUC", "add_or_add_s_auc"),
+                          ("ADD-S < 2 cm", "add_s_accuracy"), ("ADD(S) < 0.1 d", "add_or_add_s_accuracy"))
+    ]  # fmt: skip
+    return (
+        f"Best pose source: {best} (+{scores['ms_added']:.1f} ms per image over rt) against the baseline: "
+        + ", ".join(parts) + "."
+    )
+
+
 def _verdict(result: DemoResult) -> str:
     model, baseline = 100 * result.model["add_s_auc"], 100 * result.baseline["add_s_auc"]
+    best = _best_source_line(result)
+    return _model_verdict(result, model, baseline) + (f"\n{best}" if best else "")
+
+
+def _model_verdict(result: DemoResult, model: float, baseline: float) -> str:
     if result.learned:
         return (
             f"The model beats the baseline: ADD-S AUC {model:.2f} vs {baseline:.2f} "
@@ -733,6 +789,8 @@ def _write_reports(
         f"detection (COCO, model): bbox mAP {100 * coco['bbox']['AP']:.1f} (AP50 {100 * coco['bbox']['AP50']:.1f}), "
         f"segm mAP {100 * coco['segm']['AP']:.1f} (AP50 {100 * coco['segm']['AP50']:.1f})"
     )
+    source_rows = scores["pose_sources"]
+    verdict_markdown = "\n\n".join(f"**{line}**" for line in _verdict(result).splitlines())
     times = ", ".join(f"{name} {_duration(value)}" for name, value in result.seconds.items())
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
     times += f" ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load:.1f} at the end)"
@@ -741,7 +799,9 @@ def _write_reports(
     text = "\n".join(
         [title, *context, "",
          f"Pose accuracy on the held-out images, pooled over {instances} objects (scores in %; AUC over 0-10 cm):",
-         *comparison, "", _verdict(result), "",
+         *comparison, f"(Uni6D: pose source {result.pose_source})", "",
+         "Every pose source on the same detections (pooled, %; +ms/image over the RT head, measured):",
+         pose_source_table(source_rows), _verdict(result), "",
          "Uni6D per object (* = symmetric, scored with ADD-S):", model_report.to_text(),
          "Baseline per object:", baseline_report.to_text(),
          detection, f"times: {times}", "",
@@ -752,7 +812,9 @@ def _write_reports(
         [f"# {title}", "", *[f"- {line}" for line in context], "",
          f"## Pose accuracy, pooled over {instances} objects (%, AUC over 0-10 cm)", "",
          "| metric | Uni6D | baseline |", "| --- | ---: | ---: |", *[f"| {n} | {m} | {b} |" for n, m, b in rows], "",
-         f"**{_verdict(result)}**", "", "## Uni6D per object", "", model_report.to_markdown(),
+         f"Uni6D's pose source: {result.pose_source}.", "", "## Every pose source, same detections", "",
+         pose_source_table(source_rows, markdown=True), "",
+         verdict_markdown, "", "## Uni6D per object", "", model_report.to_markdown(),
          "## Baseline per object", "", baseline_report.to_markdown(), f"{detection}", "", f"Times: {times}.", ""]  # fmt: skip
     )
     paths["table_text"].write_text(text + "\n")
@@ -764,6 +826,8 @@ def _write_reports(
         "model": result.model,
         "baseline": result.baseline,
         "learned": result.learned,
+        "pose_source": result.pose_source,
+        "pose_sources": result.pose_sources,
         "coco": coco,
         "seconds": result.seconds,
         "seed": seed,
@@ -808,6 +872,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch threads (default: the cores other processes leave idle, at least 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in --out")
+    add_pose_source_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide stage messages and progress bars")
     # any DemoSettings field as JSON, for experiments and tests (not a user-facing option)
     parser.add_argument("--settings", metavar="JSON", default=None, help=argparse.SUPPRESS)
@@ -873,6 +938,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             overwrite=args.overwrite,
             progress=not args.no_progress,
+            pose_source=args.pose_source,
         )
     except (PermissionError, NotADirectoryError) as exc:
         raise ValueError(str(exc)) from exc

@@ -76,6 +76,20 @@ def json_object(text: str, option: str, *, expected: str = "a JSON object") -> D
     return value
 
 
+def add_pose_source_argument(parser: argparse.ArgumentParser) -> None:
+    """``--pose-source``: where the model's poses come from (default: the checkpoint model's)."""
+    from ..pose import POSE_SOURCES
+
+    parser.add_argument(
+        "--pose-source",
+        choices=POSE_SOURCES,
+        default=None,
+        help="where the poses come from: rt (the RT head, no post-processing), abc (rigid fit to the abc head's "
+        "object coordinates), rt+icp / abc+icp (refined by ICP against the depth), auto (per detection the one "
+        "that agrees best with the depth); default the model's",
+    )
+
+
 def add_dataset_arguments(parser: argparse.ArgumentParser, *, split: str, required: bool = True) -> None:
     """``--data``, ``--split``, ``--dataset-format`` and ``--models-dir``."""
     parser.add_argument("--data", metavar="DIR", required=required,

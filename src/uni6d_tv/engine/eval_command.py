@@ -7,7 +7,14 @@ import json
 import math
 from pathlib import Path
 
-from .cli_common import add_command_parser, add_dataset_arguments, open_dataset, output_folder, resolve_device
+from .cli_common import (
+    add_command_parser,
+    add_dataset_arguments,
+    add_pose_source_argument,
+    open_dataset,
+    output_folder,
+    resolve_device,
+)
 
 __all__ = ["add_parser", "run"]
 
@@ -43,6 +50,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
     parser.add_argument("--method", default="uni6d", help="method name of the BOP results file (default uni6d)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_pose_source_argument(parser)
+    parser.add_argument(
+        "--no-pose-source-table",
+        action="store_true",
+        help="skip the table that scores every pose source on the same detections (it costs a second pass)",
+    )
     parser.set_defaults(func=run)
     return parser
 
@@ -63,13 +76,16 @@ def run(args: argparse.Namespace) -> int:
 
     from ..metrics import COCO_STAT_NAMES, write_bop_results
     from .checkpoint import load_model
-    from .evaluate import DatasetClasses, evaluate
+    from .evaluate import DatasetClasses, evaluate, pose_source_table
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
     if args.max_images is not None and args.max_images < 1:
         raise ValueError(f"--max-images must be positive, got {args.max_images}")
     device = resolve_device(args.device)
     model, spec, checkpoint = load_model(args.checkpoint, arch_prefix="uni6d")
+    if args.pose_source is not None:
+        model.pose_source = args.pose_source
+    compare = not args.no_pose_source_table and model.roi_heads.point_channels is not None
     obj_ids = (checkpoint.get("metadata") or {}).get("obj_ids")
     label_map = {int(obj_id): int(label) for label, obj_id in obj_ids.items()} if obj_ids else None
     dataset = open_dataset(
@@ -94,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         score_threshold=args.score_threshold,
         image_keys=getattr(dataset, "image_keys", None),
         progress=not args.no_progress,
+        compare_pose_sources=compare,
     )
 
     out.mkdir(parents=True, exist_ok=True)
@@ -116,13 +133,25 @@ def run(args: argparse.Namespace) -> int:
         **result.summary(),
         "per_class": result.report.as_dicts(),
     }
+    summary["pose_source"] = model.pose_source
+    if result.pose_sources:
+        summary["pose_sources"] = {
+            row.source: {**row.report.summary(), "ms_added": row.ms_added, "fallbacks": row.fallbacks}
+            for row in result.pose_sources
+        }
+        (out / "pose_sources.md").write_text(pose_source_table(result.pose_sources, markdown=True))
+        written["pose sources (Markdown)"] = out / "pose_sources.md"
     (out / "summary.json").write_text(json.dumps(_json_ready(summary), indent=2) + "\n")
     written["summary"] = out / "summary.json"
 
     print(result.report.to_text(), end="")
     for iou_type, stats in result.coco.items():
         print(f"COCO {iou_type:<4} " + "  ".join(f"{k} {100 * stats[k]:.1f}" for k in COCO_STAT_NAMES[:3]))
-    print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}")
+    print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}, "
+          f"pose source {model.pose_source}")
+    if result.pose_sources:
+        print("Every pose source on the same detections (pooled; +ms/image over the RT head, measured):")
+        print(pose_source_table(result.pose_sources), end="")
     for what, path in written.items():
         print(f"  {what + ':':<24}{path}")
     return 0

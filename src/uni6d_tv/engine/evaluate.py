@@ -8,8 +8,10 @@ turns every image's detections into BOP results.
 
 from __future__ import annotations
 
+import math
+import statistics
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
@@ -19,7 +21,17 @@ from tqdm.auto import tqdm
 
 from .data import collate_fn
 
-__all__ = ["DatasetClasses", "EvaluationResult", "evaluate", "fit_evaluator", "pose_evaluator"]
+__all__ = [
+    "DatasetClasses",
+    "EvaluationResult",
+    "PoseSourceComparison",
+    "PoseSourceRow",
+    "evaluate",
+    "fit_evaluator",
+    "pose_evaluator",
+    "pose_source_table",
+    "time_pose_sources",
+]
 
 
 @dataclass
@@ -74,12 +86,15 @@ class EvaluationResult:
         coco (dict[str, dict[str, float]]): COCO ``bbox`` and ``segm`` statistics.
         bop_results (list[BopResult]): every detection, for a BOP results CSV.
         seconds_per_image (float): mean model time per image.
+        pose_sources (list[PoseSourceRow]): with ``compare_pose_sources``, one row per pose
+            source; otherwise empty.
     """
 
     report: Any
     coco: Dict[str, Dict[str, float]]
     bop_results: List[Any]
     seconds_per_image: float
+    pose_sources: List["PoseSourceRow"] = field(default_factory=list)
 
     def summary(self) -> Dict[str, float]:
         """Headline numbers, flat (pose summary plus ``bbox_AP``, ``segm_AP``, ...)."""
@@ -106,6 +121,147 @@ def pose_evaluator(classes: DatasetClasses, *, device: Optional[torch.device] = 
 
 
 
+@dataclass
+class PoseSourceRow:
+    """One pose source's scores and cost.
+
+    Attributes:
+        source (str): the pose source (``uni6d_tv.models.POSE_SOURCES``).
+        report (PoseReport): its pose table, on the same detections as every other source.
+        ms_added (float): milliseconds per image it adds to the RT head's path (``"rt"``),
+            measured by :func:`time_pose_sources`; NaN when not measured.
+        fallbacks (int): detections where it had too few cells and kept the RT head's pose.
+    """
+
+    source: str
+    report: Any
+    ms_added: float = math.nan
+    fallbacks: int = 0
+
+
+class PoseSourceComparison:
+    """Scores every pose source of a Uni6D model from the same detections.
+
+    Feed it the outputs of a model run with ``return_pose_candidates=True``: each source's
+    candidate (``uni6d_tv.models.pose_output_keys``) is scored as if it were the pose.
+
+    Args:
+        classes (DatasetClasses): the dataset's classes.
+        sources (sequence of str, optional): default every source.
+        score_threshold (float): detections below this score are ignored.
+    """
+
+    def __init__(self, classes: DatasetClasses, sources: Optional[Sequence[str]] = None, score_threshold: float = 0.0):
+        from ..models import POSE_SOURCES
+
+        self.sources = tuple(sources) if sources is not None else POSE_SOURCES
+        self.evaluators = {s: pose_evaluator(classes, score_threshold=score_threshold) for s in self.sources}
+        self.fallbacks = dict.fromkeys(self.sources, 0)
+
+    def update(self, outputs: Sequence[Mapping[str, Tensor]], targets: Sequence[Mapping[str, Tensor]]) -> None:
+        """Score one batch: ``outputs`` must hold every source's candidate."""
+        from ..models import pose_output_keys
+
+        for source in self.sources:
+            rotations, translations, fallback = pose_output_keys(source)
+            if outputs and rotations not in outputs[0]:
+                raise ValueError(
+                    f"the outputs have no {rotations!r}: run the model with return_pose_candidates=True to compare "
+                    "pose sources"
+                )
+            chosen = [{**out, "rotations": out[rotations], "translations": out[translations]} for out in outputs]
+            self.evaluators[source].update(chosen, targets)
+            self.fallbacks[source] += sum(int(out[fallback].sum()) for out in outputs)
+
+    def compute(self, ms_added: Optional[Mapping[str, float]] = None) -> List[PoseSourceRow]:
+        """One row per source, with the measured ``ms_added`` where given."""
+        ms_added = ms_added or {}
+        return [
+            PoseSourceRow(s, self.evaluators[s].compute(), ms_added.get(s, math.nan), self.fallbacks[s])
+            for s in self.sources
+        ]
+
+
+def time_pose_sources(
+    model: nn.Module, batches: Sequence[Sequence[Tensor]], sources: Optional[Sequence[str]] = None, *, rounds: int = 3
+) -> Dict[str, float]:
+    """Milliseconds per image each pose source adds to the RT head's path, measured.
+
+    Runs the model on the same batches with each source in turn (the abc head included where
+    the source needs it), ``rounds`` times alternating the sources, and reports each
+    source's median time per image minus that of ``"rt"``. The model's ``pose_source`` and
+    ``return_pose_candidates`` are restored afterwards.
+
+    Args:
+        model (nn.Module): a Uni6D model in eval mode.
+        batches (sequence of list[Tensor]): frames on the model's device.
+        sources (sequence of str, optional): default every source.
+        rounds (int): timed rounds per source, after one untimed.
+
+    Returns:
+        dict[str, float]: ms per image by source (``"rt"`` is 0).
+    """
+    from ..models import POSE_SOURCES
+
+    sources = tuple(sources) if sources is not None else POSE_SOURCES
+    images = sum(len(b) for b in batches)
+    if images == 0:
+        raise ValueError("time_pose_sources needs at least one image")
+    saved = model.pose_source, model.return_pose_candidates
+    times: Dict[str, List[float]] = {s: [] for s in ("rt", *sources)}
+    try:
+        model.return_pose_candidates = False
+        with torch.no_grad():
+            for round_index in range(rounds + 1):
+                for source in times:
+                    model.pose_source = source
+                    started = time.perf_counter()
+                    for frames in batches:
+                        model(list(frames))
+                    if frames and frames[0].device.type == "cuda":
+                        torch.cuda.synchronize(frames[0].device)
+                    if round_index:
+                        times[source].append(1000 * (time.perf_counter() - started) / images)
+    finally:
+        model.pose_source, model.return_pose_candidates = saved
+    base = statistics.median(times["rt"])
+    return {s: statistics.median(times[s]) - base for s in sources}
+
+
+def pose_source_table(rows: Sequence[PoseSourceRow], *, markdown: bool = False) -> str:
+    """One line per pose source: the pooled scores (%), errors and added time.
+
+    Args:
+        rows (sequence of PoseSourceRow): from :meth:`PoseSourceComparison.compute`.
+        markdown (bool): a Markdown table instead of fixed-width text.
+
+    Returns:
+        str: the table, ending with a newline.
+    """
+    header = ["pose source", "ADD-S AUC", "ADD(S) AUC", "ADD-S<2cm", "ADD(S)<0.1d", "t err (cm)", "R err (deg)",
+              "+ms/image", "fallbacks"]  # fmt: skip
+
+    def number(value: float, scale: float = 1.0, digits: int = 2) -> str:
+        return "-" if math.isnan(value) else f"{scale * value:.{digits}f}"
+
+    body = []
+    for row in rows:
+        pooled = row.report.pooled
+        body.append([
+            row.source,
+            number(pooled.add_s_auc, 100), number(pooled.add_or_add_s_auc, 100),
+            number(pooled.add_s_accuracy, 100), number(pooled.add_or_add_s_accuracy, 100),
+            number(pooled.translation_error, 100), number(pooled.rotation_error, digits=1),
+            number(row.ms_added, digits=1), str(row.fallbacks),
+        ])  # fmt: skip
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "| --- |" + " ---: |" * (len(header) - 1)]
+        return "\n".join(lines + ["| " + " | ".join(cells) + " |" for cells in body]) + "\n"
+    widths = [max(len(cells[i]) for cells in [header, *body]) for i in range(len(header))]
+    lines = ["  ".join([c[0].ljust(widths[0])] + [x.rjust(w) for x, w in zip(c[1:], widths[1:])]) for c in [header, *body]]
+    return "\n".join(lines) + "\n"
+
+
 @torch.no_grad()
 def evaluate(
     model: nn.Module,
@@ -118,6 +274,8 @@ def evaluate(
     score_threshold: float = 0.0,
     image_keys: Optional[Sequence[Tuple[int, int]]] = None,
     progress: bool = False,
+    compare_pose_sources: bool = False,
+    timing_images: int = 8,
 ) -> EvaluationResult:
     """Evaluate a pose model on a dataset.
 
@@ -133,6 +291,11 @@ def evaluate(
             ``image_id``; default the dataset's ``image_keys`` (``BOPDataset``), else
             ``(0, image_id)``.
         progress (bool): show a tqdm bar.
+        compare_pose_sources (bool): also score every pose source of a Uni6D model on the same
+            detections (a second, untimed pass per batch with ``return_pose_candidates``), and
+            time what each adds on the first ``timing_images`` images
+            (:func:`time_pose_sources`); the rows go to ``pose_sources``.
+        timing_images (int): images the pose-source timing runs on.
 
     Returns:
         EvaluationResult: the pose report, COCO statistics and BOP results.
@@ -153,6 +316,8 @@ def evaluate(
     model.eval().to(device)
     loader = DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=collate_fn)
     seconds, images_done = 0.0, 0
+    comparison = PoseSourceComparison(classes, score_threshold=score_threshold) if compare_pose_sources else None
+    timing_batches: List[List[Tensor]] = []
     for frames, targets in tqdm(loader, desc="eval", disable=not progress, dynamic_ncols=True):
         frames = [f.to(device) for f in frames]
         started = time.perf_counter()
@@ -171,6 +336,10 @@ def evaluate(
         targets = [{k: (v.as_subclass(Tensor) if isinstance(v, Tensor) else v) for k, v in t.items()} for t in targets]
         poses.update(outputs, targets)
         coco.update(outputs, targets)
+        if comparison is not None:
+            comparison.update(_candidate_outputs(model, frames), targets)
+            if sum(len(b) for b in timing_batches) < timing_images:
+                timing_batches.append(frames)
         for output, target in zip(outputs, targets):
             image_id = int(target["image_id"])
             scene_id, im_id = image_keys[image_id] if image_keys is not None else (0, image_id)
@@ -183,7 +352,19 @@ def evaluate(
                 time=elapsed,
                 obj_ids=classes.obj_ids,
             )
-    return EvaluationResult(poses.compute(), coco.compute(), bop_results, seconds / max(images_done, 1))
+    rows = comparison.compute(time_pose_sources(model, timing_batches)) if comparison is not None else []
+    return EvaluationResult(poses.compute(), coco.compute(), bop_results, seconds / max(images_done, 1), rows)
+
+
+def _candidate_outputs(model: nn.Module, frames: List[Tensor]) -> List[Dict[str, Tensor]]:
+    """The model's outputs with every pose source's candidate, on the CPU."""
+    saved = model.return_pose_candidates
+    model.return_pose_candidates = True
+    try:
+        outputs = model(frames)
+    finally:
+        model.return_pose_candidates = saved
+    return [{k: v.cpu() for k, v in out.items()} for out in outputs]
 
 
 def fit_evaluator(classes: Optional[DatasetClasses] = None, **kwargs: Any):

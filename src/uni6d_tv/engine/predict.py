@@ -150,10 +150,20 @@ def read_rgbd(
 
 @torch.no_grad()
 def predict(
-    model: nn.Module, frames: Sequence[Tensor], *, device: Union[str, torch.device] = "cpu"
+    model: nn.Module,
+    frames: Sequence[Tensor],
+    *,
+    device: Union[str, torch.device] = "cpu",
+    pose_source: Optional[str] = None,
 ) -> List[Dict[str, Tensor]]:
-    """Run a model in eval mode on frames; outputs come back on the CPU."""
+    """Run a model in eval mode on frames; outputs come back on the CPU.
+
+    ``pose_source`` (one of ``uni6d_tv.models.POSE_SOURCES``), when given, is set on the model
+    first and stays set.
+    """
     device = torch.device(device)
+    if pose_source is not None:
+        model.pose_source = pose_source
     model.eval().to(device)
     outputs = model([f.to(device) for f in frames])
     return [{k: v.detach().cpu() for k, v in out.items()} for out in outputs]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .cli_common import DATASET_FORMATS, add_command_parser, output_folder, resolve_device
+from .cli_common import DATASET_FORMATS, add_command_parser, add_pose_source_argument, output_folder, resolve_device
 
 __all__ = ["add_parser", "run"]
 
@@ -53,6 +53,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="draw each pose as its 3D box (default), its projected model points, or no overlays")
     parser.add_argument("--device", default="auto", help="auto (default), cpu, cuda or cuda:N")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_pose_source_argument(parser)
     parser.set_defaults(func=run)
     return parser
 
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     overlays = out / "overlays"
     records = []
     for name, frame, K in tqdm(inputs, total=count, desc="predict", disable=args.no_progress, dynamic_ncols=True):
-        (prediction,) = predict(model, [frame], device=device)
+        (prediction,) = predict(model, [frame], device=device, pose_source=args.pose_source)
         records += detection_records(
             prediction, image=name, class_names=class_names, obj_ids=obj_ids, score_threshold=args.score_threshold
         )

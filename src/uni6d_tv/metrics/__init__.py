@@ -1,7 +1,7 @@
 """Evaluation of 6D pose estimates: pose errors, the YCB-Video and LineMOD scores, COCO mAP, BOP export.
 
 * :mod:`~uni6d_tv.metrics.pose_errors` - ADD, ADD-S (exact nearest neighbours, chunked torch),
-  ADD(S), translation error; batched and device-agnostic.
+  ADD(S), translation and rotation error; batched and device-agnostic.
 * :mod:`~uni6d_tv.metrics.auc` - the YCB-Video toolbox's AUC (``VOCap``) and accuracies below a
   threshold (ADD-S < 2 cm, ADD(-S) < 0.1 d).
 * :class:`PoseEvaluator` - accumulates model outputs against targets and computes the
@@ -21,6 +21,7 @@ from .pose_errors import (
     add_error,
     add_or_add_s_error,
     add_s_error,
+    rotation_error,
     translation_error,
 )
 from .report import PoseMetrics, PoseReport
@@ -30,6 +31,7 @@ __all__ = [
     "add_s_error",
     "add_or_add_s_error",
     "translation_error",
+    "rotation_error",
     "DEFAULT_CHUNK_SIZE",
     "vocap_auc",
     "accuracy_below",

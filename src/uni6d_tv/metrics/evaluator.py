@@ -28,14 +28,14 @@ from ..datasets.object_models import point_set_diameter
 from ._distributed import gather_from_all_processes
 from ._inputs import image_id_of
 from .auc import accuracy_below, vocap_auc
-from .pose_errors import DEFAULT_CHUNK_SIZE, _check_chunk_size, add_error, add_s_error, translation_error
+from .pose_errors import DEFAULT_CHUNK_SIZE, _check_chunk_size, add_error, add_s_error, rotation_error, translation_error
 from .report import _SCORES, PoseMetrics, PoseReport
 
 __all__ = ["match_instances", "PoseEvaluator"]
 
 _PREDICTION_KEYS = ("labels", "scores", "rotations", "translations")
 _TARGET_KEYS = ("labels", "rotations", "translations")
-_ERROR_KEYS = ("add_s", "add_or_add_s", "translation_error")
+_ERROR_KEYS = ("add_s", "add_or_add_s", "translation_error", "rotation_error")
 _RECORD_KEYS = ("image_id", "labels", "matched", "scores", *_ERROR_KEYS)
 
 
@@ -372,6 +372,7 @@ class PoseEvaluator:
         errors["add_s"][hit] = add_s
         errors["add_or_add_s"][hit] = add_or_add_s
         errors["translation_error"][hit] = translation_error(t_pred, t_gt).cpu().to(torch.float64)
+        errors["rotation_error"][hit] = rotation_error(R_pred, R_gt).cpu().to(torch.float64)
         return errors
 
     def instance_errors(self) -> Dict[str, Tensor]:
@@ -381,7 +382,8 @@ class PoseEvaluator:
             dict[str, Tensor]: ``image_id`` (the target's ``image_id``, else the image's running
             index), ``labels``, ``matched`` (index of the matched prediction in its image, ``-1``
             for a miss), ``scores`` (``NaN`` for a miss) and the errors in metres ``add_s``,
-            ``add_or_add_s`` and ``translation_error`` (``inf`` for a miss).
+            ``add_or_add_s`` and ``translation_error``, and ``rotation_error`` in degrees
+            (``inf`` for a miss).
         """
         if not self._records:
             empty = {key: torch.zeros(0, dtype=torch.int64) for key in ("image_id", "labels", "matched")}
@@ -397,6 +399,7 @@ class PoseEvaluator:
     ) -> PoseMetrics:
         diameters = torch.tensor([self.diameters[int(k)] for k in rows["labels"]], dtype=torch.float64)
         matched_errors = rows["translation_error"][rows["matched"] >= 0]
+        matched_angles = rows["rotation_error"][rows["matched"] >= 0]
         return PoseMetrics(
             name=name,
             class_id=class_id,
@@ -408,6 +411,7 @@ class PoseEvaluator:
             add_s_accuracy=accuracy_below(rows["add_s"], self.add_s_threshold),
             add_or_add_s_accuracy=accuracy_below(rows["add_or_add_s"], self.diameter_fraction * diameters),
             translation_error=float(matched_errors.mean()) if matched_errors.numel() else math.nan,
+            rotation_error=float(matched_angles.mean()) if matched_angles.numel() else math.nan,
         )
 
     def compute(self) -> PoseReport:
@@ -438,7 +442,7 @@ class PoseEvaluator:
             symmetric=None,
             count=pooled.count,
             misses=pooled.misses,
-            **{key: class_mean(key) for key in (*_SCORES, "translation_error")},
+            **{key: class_mean(key) for key in (*_SCORES, "translation_error", "rotation_error")},
         )
         return PoseReport(
             per_class=tuple(per_class),

@@ -41,6 +41,7 @@ __all__ = [
     "add_s_error",
     "add_or_add_s_error",
     "translation_error",
+    "rotation_error",
 ]
 
 #: Point pairs held at once: 2**24 distances are 64 MiB in float32.
@@ -221,3 +222,26 @@ def translation_error(t_pred: Tensor, t_gt: Tensor) -> Tensor:
             f"t_pred and t_gt must both be [N, 3] translations, got {tuple(t_pred.shape)} and {tuple(t_gt.shape)}"
         )
     return (t_pred - t_gt.to(t_pred)).norm(dim=-1)
+
+
+def rotation_error(R_pred: Tensor, R_gt: Tensor) -> Tensor:
+    """Angle of the rotation between estimated and ground-truth rotations, in degrees.
+
+    The geodesic distance ``arccos((trace(R_pred^T R_gt) - 1) / 2)``. It is not aware of
+    symmetries: for a symmetric object an equally right pose can score up to 180 degrees
+    (ADD-S is the symmetric-aware measure).
+
+    Args:
+        R_pred (Tensor): ``[N, 3, 3]`` estimated rotations.
+        R_gt (Tensor): ``[N, 3, 3]`` ground-truth rotations.
+
+    Returns:
+        Tensor: ``[N]`` angles in degrees, in ``[0, 180]``.
+    """
+    if R_pred.ndim != 3 or R_pred.shape[-2:] != (3, 3) or R_pred.shape != R_gt.shape:
+        raise ValueError(
+            f"R_pred and R_gt must both be [N, 3, 3] rotations, got {tuple(R_pred.shape)} and {tuple(R_gt.shape)}"
+        )
+    R_gt = R_gt.to(R_pred)
+    cosine = ((R_pred * R_gt).sum(dim=(-1, -2)) - 1) / 2
+    return torch.rad2deg(torch.arccos(cosine.clamp(-1.0, 1.0)))

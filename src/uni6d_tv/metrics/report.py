@@ -36,6 +36,8 @@ class PoseMetrics:
             the class diameter (LineMOD's ADD(-S) accuracy).
         translation_error (float): mean translation error of the matched instances, metres
             (``NaN`` without any).
+        rotation_error (float): mean rotation error of the matched instances, degrees, not
+            symmetry-aware (``NaN`` without any).
     """
 
     name: str
@@ -48,6 +50,7 @@ class PoseMetrics:
     add_s_accuracy: float
     add_or_add_s_accuracy: float
     translation_error: float
+    rotation_error: float = math.nan
 
 
 _SCORES = ("add_s_auc", "add_or_add_s_auc", "add_s_accuracy", "add_or_add_s_accuracy")
@@ -86,6 +89,7 @@ class PoseReport:
         out = {key: getattr(self.pooled, key) for key in _SCORES}
         out.update({f"{key}_class_mean": getattr(self.class_mean, key) for key in _SCORES})
         out["translation_error"] = self.pooled.translation_error
+        out["rotation_error"] = self.pooled.rotation_error
         return out
 
     def to_csv(self, path: Union[str, os.PathLike]) -> Path:
@@ -121,12 +125,14 @@ class PoseReport:
             f"ADD-S<{100 * self.add_s_threshold:g}cm",
             f"ADD(S)<{self.diameter_fraction:g}d",
             "t err (cm)",
+            "R err (deg)",
         ]
         body = []
         for row in self.rows():
             name = f"{row.name}*" if row.symmetric else row.name
             scores = [_percent(getattr(row, key)) for key in _SCORES]
-            body.append([name, str(row.count), str(row.misses), *scores, _centimetres(row.translation_error)])
+            angle = "-" if math.isnan(row.rotation_error) else f"{row.rotation_error:.1f}"
+            body.append([name, str(row.count), str(row.misses), *scores, _centimetres(row.translation_error), angle])
         return header, body
 
     def to_markdown(self) -> str:

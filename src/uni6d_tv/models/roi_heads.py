@@ -17,9 +17,37 @@ from torch import nn, Tensor
 from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_inference, maskrcnn_loss, RoIHeads
 from torchvision.ops import roi_align
 
-from ..geometry import quaternion_to_rotation_matrix, transform_points
+from ..geometry import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion, transform_points
+from ..pose import POSE_SOURCES, depth_residual, fit_rigid_irls, icp, sample_roi_grid
 
-__all__ = ["loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
+__all__ = ["POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
+
+_ABC_SOURCES = ("abc", "abc+icp", "auto")
+
+# the fit's settings (measured in BENCHMARKS.md): IRLS matched RANSAC's accuracy with 30 %
+# outliers at a fifth of its time
+_MIN_FIT_CELLS = 16
+_MASK_THRESHOLD = 0.5
+_IRLS_ITERATIONS = 10
+_IRLS_SCALE_M = 0.005
+_ICP_ITERATIONS = 10
+_ICP_KEEP = 0.9
+
+
+def pose_output_keys(source: str) -> Tuple[str, str, str]:
+    """The output keys of one pose source's candidate (``return_pose_candidates``).
+
+    Args:
+        source (str): one of :data:`POSE_SOURCES`.
+
+    Returns:
+        tuple[str, str, str]: the rotation, translation and fallback keys, e.g.
+        ``("rotations_abc_icp", "translations_abc_icp", "pose_fallback_abc_icp")``.
+    """
+    if source not in POSE_SOURCES:
+        raise ValueError(f"unknown pose source {source!r}; expected one of {list(POSE_SOURCES)}")
+    suffix = source.replace("+", "_")
+    return f"rotations_{suffix}", f"translations_{suffix}", f"pose_fallback_{suffix}"
 
 
 def _zero_loss(*predictions: Tensor) -> Tensor:
@@ -154,6 +182,15 @@ def _select_class(per_class: Tensor, labels: Tensor) -> Tensor:
     return per_class[torch.arange(labels.numel(), device=labels.device), labels]
 
 
+def _scatter_per_image(outputs: Dict[str, Tensor], rois: "_RoIs", result: List[Dict[str, Tensor]]) -> None:
+    """Split per-RoI outputs ``[K, ...]`` into each image's result dict (floats as float32)."""
+    per_image = [b.shape[0] for b in rois.boxes]
+    for key, value in outputs.items():
+        value = value.float() if value.is_floating_point() else value
+        for r, v in zip(result, value.split(per_image)):
+            r[key] = v
+
+
 class _RoIs(NamedTuple):
     """The RoIs the mask and pose heads run on, per image: the positive training samples, or
     the detections at inference (where ``matched_idxs`` is None)."""
@@ -191,6 +228,19 @@ class Uni6DRoIHeads(RoIHeads):
     ``obj_coords`` ``[N, 3, M, M]``, the predicted object coordinates on each box's RoI grid
     (the abc head is otherwise skipped at inference).
 
+    ``pose_source`` says where ``rotations`` / ``translations`` / ``quaternions`` come from
+    (:data:`POSE_SOURCES`): ``"rt"`` the RT head, as in the paper; ``"abc"`` a robust rigid fit
+    (:func:`~uni6d_tv.pose.fit_rigid_irls`) of the abc head's object coordinates to the camera
+    points ``(x, y, d)`` of the input, sampled on the same RoI grid and weighted by the
+    predicted mask and valid depth; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by
+    trimmed ICP (:func:`~uni6d_tv.pose.icp`) of the class's model points against those camera
+    points; ``"auto"`` per detection the candidate with the smallest
+    :func:`~uni6d_tv.pose.depth_residual`. Every detection also gets the RT head's own pose,
+    ``rotations_rt`` ``[N, 3, 3]`` and ``translations_rt`` ``[N, 3]``, and ``pose_fallback``
+    ``[N]`` bool: True where fewer than 16 grid cells had mask and depth, so the pose is the RT
+    head's. With ``return_pose_candidates`` every source's pose is returned as well, under
+    :func:`pose_output_keys`.
+
     The first arguments are :class:`~torchvision.models.detection.roi_heads.RoIHeads`'s.
 
     Args:
@@ -210,6 +260,12 @@ class Uni6DRoIHeads(RoIHeads):
             network input (:class:`~uni6d_tv.models.Uni6D` passes it).
         abc_rois_per_image (int, optional): in training, the abc head runs on at most this many
             of each image's positive RoIs, drawn at random; None runs it on all of them.
+        pose_source (str): one of :data:`POSE_SOURCES`, see above.
+        return_pose_candidates (bool): also return every pose source's candidate.
+        point_channels (sequence of 3 (int, float, float), optional): for each of the camera
+            point's ``x``, ``y`` and ``d``, the network input channel holding it and that
+            channel's normalisation ``(mean, std)``, metres. Needed by every pose source but
+            ``"rt"``.
     """
 
     def __init__(
@@ -238,6 +294,9 @@ class Uni6DRoIHeads(RoIHeads):
         return_obj_coords: bool = False,
         rt_input_channels: Sequence[int] = (),
         abc_rois_per_image: Optional[int] = None,
+        pose_source: str = "rt",
+        return_pose_candidates: bool = False,
+        point_channels: Optional[Sequence[Tuple[int, float, float]]] = None,
     ):
         super().__init__(
             box_roi_pool,
@@ -270,6 +329,27 @@ class Uni6DRoIHeads(RoIHeads):
         self.rt_input_channels = list(rt_input_channels)
         self.register_buffer("symmetric", symmetric.to(torch.bool))
         self.register_buffer("object_points", object_points)
+        self.point_channels = None if point_channels is None else [tuple(c) for c in point_channels]
+        if self.point_channels is not None and len(self.point_channels) != 3:
+            raise ValueError(f"point_channels must give x, y and d as (channel, mean, std), got {point_channels}")
+        self.return_pose_candidates = return_pose_candidates
+        self.pose_source = pose_source
+
+    @property
+    def pose_source(self) -> str:
+        """Where the inference poses come from: one of :data:`POSE_SOURCES`."""
+        return self._pose_source
+
+    @pose_source.setter
+    def pose_source(self, value: str) -> None:
+        if value not in POSE_SOURCES:
+            raise ValueError(f"pose_source must be one of {list(POSE_SOURCES)}, got {value!r}")
+        if value != "rt" and self.point_channels is None:
+            raise ValueError(
+                f"pose_source {value!r} fits the pose to the camera points, but this model's network input has no "
+                "x and y channels (point_channels is None): use pose_source='rt', or a channel config with xy"
+            )
+        self._pose_source = value
 
     # --- targets -----------------------------------------------------------------------------
     _POSE_TARGETS = {
@@ -364,8 +444,14 @@ class Uni6DRoIHeads(RoIHeads):
         mask_features = self.mask_roi_pool(features, rois.boxes, image_shapes)
         losses.update(self._forward_mask(mask_features, rois, targets, result))
         losses.update(self._forward_pose(features, rois, image_shapes, targets, result, network_input))
-        if self.training or self.return_obj_coords:
+        fits_pose = not self.training and (self.pose_source != "rt" or self.return_pose_candidates)
+        if self.training or self.return_obj_coords or (fits_pose and self._needs_abc()):
             losses.update(self._forward_abc(mask_features, rois, targets, result))
+        if fits_pose:
+            self._forward_pose_fit(rois, result, network_input, mask_features.shape[-1])
+            if not self.return_obj_coords:
+                for r in result:
+                    r.pop("obj_coords", None)
         return result, losses
 
     def _forward_box(
@@ -435,12 +521,96 @@ class Uni6DRoIHeads(RoIHeads):
             )
             return {"loss_rt": loss}
         quaternions = torch.where(quaternions[:, :1] < 0, -quaternions, quaternions)
-        per_image = [len(b) for b in rois.boxes]
-        outputs = {"rotations": rotations, "translations": translations, "quaternions": quaternions}
-        for key, value in outputs.items():
-            for r, v in zip(result, value.float().split(per_image)):
-                r[key] = v
+        outputs = {
+            "rotations": rotations,
+            "translations": translations,
+            "quaternions": quaternions,
+            "rotations_rt": rotations,
+            "translations_rt": translations,
+            "pose_fallback": torch.zeros(labels.shape, dtype=torch.bool, device=labels.device),
+        }
+        _scatter_per_image(outputs, rois, result)
         return {}
+
+    def _needs_abc(self) -> bool:
+        return self.return_pose_candidates or self.pose_source in _ABC_SOURCES
+
+    def _camera_points(self, network_input: Optional[Tensor]) -> Tensor:
+        """``[B, 3, H, W]`` the camera points ``(x, y, d)`` (metres) of the batched network input."""
+        if network_input is None:
+            raise ValueError(
+                f"pose_source {self.pose_source!r} needs network_input, the [B, C, H, W] batched network input, "
+                "passed to the RoI heads (Uni6D.forward does)"
+            )
+        channels = [network_input[:, c] * std + mean for c, mean, std in self.point_channels]
+        points = torch.stack(channels, dim=1)
+        # depth normalisation round-trips missing depth (0) to a few nanometres, not exactly 0
+        measured = points[:, 2:] > 1e-4
+        return points * measured
+
+    def _forward_pose_fit(
+        self, rois: _RoIs, result: List[Dict[str, Tensor]], network_input: Optional[Tensor], grid_size: int
+    ) -> None:
+        """Replace the RT head's poses by ``pose_source``'s (and add the candidates).
+
+        Every source works on the abc head's ``grid_size x grid_size`` RoI grid (the mask RoI
+        pool's, where the mask head's output has twice the resolution): the mask
+        probabilities are averaged onto it, and the camera points sampled at its cells.
+        """
+        sources = POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)
+        uses_icp = any(s not in ("rt", "abc") for s in sources)
+        if uses_icp and self.object_points is None:
+            raise ValueError(
+                f"pose sources {[s for s in sources if s not in ('rt', 'abc')]} refine the pose against the model "
+                "points: pass object_points=... to the model or its builder"
+            )
+        boxes, labels = torch.cat(rois.boxes), torch.cat(rois.labels)
+        image_index = torch.cat(
+            [torch.full((b.shape[0],), i, dtype=torch.int64, device=b.device) for i, b in enumerate(rois.boxes)]
+        )
+        mask_prob = F.adaptive_avg_pool2d(torch.cat([r["masks"] for r in result]), grid_size)[:, 0]
+        observed = sample_roi_grid(self._camera_points(network_input), image_index, boxes, grid_size)
+        observed = observed.flatten(2).transpose(1, 2)  # [K, M*M, 3]
+        weights = mask_prob.flatten(1) * (mask_prob.flatten(1) >= _MASK_THRESHOLD) * (observed[..., 2] > 0)
+        rt = (torch.cat([r["rotations_rt"] for r in result]), torch.cat([r["translations_rt"] for r in result]))
+        no_fallback = torch.zeros(labels.shape, dtype=torch.bool, device=labels.device)
+        candidates: Dict[str, Tuple[Tensor, Tensor, Tensor]] = {"rt": (*rt, no_fallback)}
+        model_points = self.object_points[labels] if uses_icp else None
+        if any(s in _ABC_SOURCES for s in sources):
+            coords = torch.cat([r["obj_coords"] for r in result]).flatten(2).transpose(1, 2)
+            fit = fit_rigid_irls(
+                coords, observed, weights, iterations=_IRLS_ITERATIONS, scale=_IRLS_SCALE_M, min_points=_MIN_FIT_CELLS
+            )
+            R = torch.where(fit.valid[:, None, None], fit.rotations, rt[0])
+            t = torch.where(fit.valid[:, None], fit.translations, rt[1])
+            candidates["abc"] = (R, t, ~fit.valid)
+        for start in ("rt", "abc"):
+            if f"{start}+icp" in sources or ("auto" in sources and start in candidates):
+                R, t, fallback = candidates[start]
+                refined = icp(
+                    model_points, observed, weights, R, t, iterations=_ICP_ITERATIONS, keep=_ICP_KEEP,
+                    min_points=_MIN_FIT_CELLS,
+                )  # fmt: skip
+                candidates[f"{start}+icp"] = (refined.rotations, refined.translations, fallback | ~refined.valid)
+        if "auto" in sources:
+            names = [s for s in POSE_SOURCES if s in candidates]
+            residuals = torch.stack(
+                [depth_residual(model_points, observed, weights, *candidates[s][:2], keep=_ICP_KEEP) for s in names]
+            )
+            best = residuals.argmin(dim=0)
+            rows = torch.arange(best.shape[0], device=best.device)
+            candidates["auto"] = tuple(
+                torch.stack([candidates[s][i] for s in names])[best, rows] for i in range(3)
+            )  # type: ignore[assignment]
+        outputs: Dict[str, Tensor] = {}
+        if self.return_pose_candidates:
+            for source in POSE_SOURCES:
+                outputs.update(zip(pose_output_keys(source), candidates[source]))
+        R, t, fallback = candidates[self.pose_source]
+        outputs.update(
+            rotations=R, translations=t, quaternions=rotation_matrix_to_quaternion(R), pose_fallback=fallback
+        )
+        _scatter_per_image(outputs, rois, result)
 
     def _forward_abc(
         self,
@@ -459,8 +629,7 @@ class Uni6DRoIHeads(RoIHeads):
             gt_coords = [t["obj_coords"] for t in targets]
             gt_masks = [t["masks"] for t in targets]
             return {"loss_abc": loss_abc(coords, rois.boxes, gt_coords, gt_masks, rois.matched_idxs)}
-        for r, c in zip(result, coords.float().split([len(b) for b in rois.boxes])):
-            r["obj_coords"] = c
+        _scatter_per_image({"obj_coords": coords}, rois, result)
         return {}
 
     # --- checkpoints -------------------------------------------------------------------------

@@ -174,7 +174,20 @@ class Uni6D(MaskRCNN):
         - rotations (``FloatTensor[N, 3, 3]``), translations (``FloatTensor[N, 3]``, metres),
         - quaternions (``FloatTensor[N, 4]``): the rotations as ``(w, x, y, z)``, ``w >= 0``,
         - obj_coords (``FloatTensor[N, 3, M, M]``, only with ``return_obj_coords``): predicted
-          object coordinates on each box's ``M x M`` RoI grid.
+          object coordinates on each box's ``M x M`` RoI grid,
+        - rotations_rt (``FloatTensor[N, 3, 3]``), translations_rt (``FloatTensor[N, 3]``):
+          the RT head's own pose, whatever ``pose_source`` says,
+        - pose_fallback (``BoolTensor[N]``): True where ``pose_source`` had too few grid cells
+          with mask and depth and the pose is the RT head's,
+        - with ``return_pose_candidates``, every pose source's rotations, translations and
+          fallback flags, under ``uni6d_tv.models.pose_output_keys(source)``.
+
+    ``pose_source`` picks the pose (also settable later, ``model.pose_source = "abc+icp"``):
+    ``"rt"`` the RT head alone, the paper's, with no post-processing; ``"abc"`` a robust rigid
+    fit of the abc head's object coordinates to the input's camera points on the same RoI
+    grid; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by ICP against the depth inside the
+    predicted mask; ``"auto"`` per detection the candidate that agrees best with the depth.
+    Every source but ``"rt"`` needs the ``xy`` channels, and the ICP ones ``object_points``.
 
     The channel config is saved in the state dict; loading a checkpoint saved with another
     config is refused.
@@ -198,6 +211,10 @@ class Uni6D(MaskRCNN):
         loss_weights (dict[str, float], optional): initial loss weights, keys of
             :meth:`set_loss_weights`; each defaults to 1.
         return_obj_coords (bool): also run the abc head at inference.
+        pose_source (str): where inference poses come from (see above): ``"rt"``, ``"abc"``,
+            ``"rt+icp"``, ``"abc+icp"`` or ``"auto"``.
+        return_pose_candidates (bool): also return every pose source's candidate, so that one
+            pass scores them all.
         rt_head (nn.Module, optional): RT head shared layers, on ``[K, (C + G) * R * R]``: the
             box RoI-pooled features (``C = backbone.out_channels``, ``R`` the box pool's output
             size) and, with ``rt_input_geometry``, the ``G`` RoI-aligned geometry channels;
@@ -235,6 +252,8 @@ class Uni6D(MaskRCNN):
         num_model_points: int = 500,
         loss_weights: Optional[Mapping] = None,
         return_obj_coords: bool = False,
+        pose_source: str = "rt",
+        return_pose_candidates: bool = False,
         rt_head: Optional[nn.Module] = None,
         rt_predictor: Optional[nn.Module] = None,
         abc_head: Optional[nn.Module] = None,
@@ -324,6 +343,9 @@ class Uni6D(MaskRCNN):
             return_obj_coords=return_obj_coords,
             rt_input_channels=geometry_channels,
             abc_rois_per_image=abc_rois_per_image,
+            pose_source=pose_source,
+            return_pose_candidates=return_pose_candidates,
+            point_channels=_point_channels(channels),
         )
         self._loss_weights = dict.fromkeys(LOSS_WEIGHT_GROUPS, 1.0)
         self.set_loss_weights(**dict(loss_weights or {}))
@@ -370,6 +392,24 @@ class Uni6D(MaskRCNN):
     @return_obj_coords.setter
     def return_obj_coords(self, value: bool) -> None:
         self.roi_heads.return_obj_coords = bool(value)
+
+    @property
+    def pose_source(self) -> str:
+        """Where inference poses come from, one of ``uni6d_tv.models.POSE_SOURCES`` (see the class docstring)."""
+        return self.roi_heads.pose_source
+
+    @pose_source.setter
+    def pose_source(self, value: str) -> None:
+        self.roi_heads.pose_source = value
+
+    @property
+    def return_pose_candidates(self) -> bool:
+        """Whether inference also returns every pose source's candidate (``pose_output_keys``)."""
+        return self.roi_heads.return_pose_candidates
+
+    @return_pose_candidates.setter
+    def return_pose_candidates(self, value: bool) -> None:
+        self.roi_heads.return_pose_candidates = bool(value)
 
     # --- forward -----------------------------------------------------------------------------
     def forward(
@@ -443,6 +483,14 @@ def _check_degenerate_boxes(targets: List[Dict[str, Tensor]]) -> None:
                 "All bounding boxes should have positive height and width. "
                 f"Found invalid box {boxes[degenerate][0].tolist()} for target at index {index}.",
             )
+
+
+def _point_channels(channels: ChannelConfig) -> Optional[List[Tuple[int, float, float]]]:
+    """``(channel, mean, std)`` of the camera point's x, y and d in the network input, if it has them."""
+    if not channels.xy:
+        return None
+    names, mean, std = channels.names, channels.image_mean, channels.image_std
+    return [(names.index(n), mean[names.index(n)], std[names.index(n)]) for n in ("x", "y", "depth")]
 
 
 def _as_channel_config(channels: Union[ChannelConfig, str, None]) -> ChannelConfig:
