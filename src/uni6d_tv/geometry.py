@@ -32,6 +32,7 @@ __all__ = [
     "depth_normals",
     "quaternion_to_rotation_matrix",
     "rotation_matrix_to_quaternion",
+    "rotation_6d_to_matrix",
 ]
 
 
@@ -270,3 +271,27 @@ def rotation_matrix_to_quaternion(R: Tensor) -> Tensor:
     chosen = candidates.gather(-2, best[..., None, None].expand(best.shape + (1, 4))).squeeze(-2)
     q = chosen / chosen.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     return torch.where(q[..., :1] < 0, -q, q)
+
+
+def rotation_6d_to_matrix(x: Tensor) -> Tensor:
+    """Rotation matrices of the continuous 6D representation (Zhou et al., CVPR 2019).
+
+    The six numbers are two 3-vectors ``a1 = x[..., :3]`` and ``a2 = x[..., 3:]``;
+    Gram-Schmidt makes them the first two columns of ``R``, ``b1 = a1 / |a1|`` and
+    ``b2 = normalise(a2 - (b1 . a2) b1)``, and ``b3 = b1 x b2`` the third, so ``R`` is always
+    a proper rotation. The representation of ``R`` is its first two columns.
+
+    Args:
+        x (Tensor): ``[..., 6]`` the two vectors, concatenated.
+
+    Returns:
+        Tensor: ``[..., 3, 3]`` rotation matrices with columns ``b1, b2, b3``.
+    """
+    if x.shape[-1] != 6:
+        raise ValueError(f"the 6D rotation representation must be [..., 6], got shape {tuple(x.shape)}")
+    a1, a2 = x[..., :3], x[..., 3:]
+    b1 = a1 / a1.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    a2 = a2 - (b1 * a2).sum(dim=-1, keepdim=True) * b1
+    b2 = a2 / a2.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    b3 = torch.linalg.cross(b1, b2, dim=-1)
+    return torch.stack((b1, b2, b3), dim=-1)

@@ -18,7 +18,7 @@ depth, background): weights are never negative.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -312,6 +312,31 @@ def _trimmed(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
     return weights * (distance <= limit)
 
 
+def _point_to_plane_step(
+    matched: Tensor, observed: Tensor, normals: Tensor, weights: Tensor, R: Tensor, t: Tensor
+) -> Tuple[Tensor, Tensor]:
+    """One Gauss-Newton step of ``sum w ((R m + t - o) . n)^2``, linearised about the observed centroid."""
+    dtype = R.dtype
+    placed, o, n, w = (x.to(_FIT_DTYPE) for x in (transform_points(R, t, matched), observed, normals, weights))
+    centre = (w[..., None] * o).sum(dim=1) / w.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    residual = ((placed - o) * n).sum(dim=-1)  # [K, N]
+    jacobian = torch.cat((torch.linalg.cross(placed - centre[:, None], n, dim=-1), n), dim=-1)  # [K, N, 6]
+    A = (jacobian * w[..., None]).transpose(1, 2) @ jacobian
+    b = -((jacobian * (w * residual)[..., None]).sum(dim=1))
+    # a little damping keeps the directions a surface does not constrain (a plane's slide) still
+    damping = 1e-6 * A.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-12)
+    x = torch.linalg.solve(A + damping[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device), b)
+    omega, shift = x[:, :3], x[:, 3:]
+    zero = torch.zeros_like(omega[:, 0])
+    skew = torch.stack(
+        (zero, -omega[:, 2], omega[:, 1], omega[:, 2], zero, -omega[:, 0], -omega[:, 1], omega[:, 0], zero), dim=-1
+    ).view(-1, 3, 3)
+    step = torch.linalg.matrix_exp(skew)
+    R_new = step @ R.to(_FIT_DTYPE)
+    t_new = (step @ (t.to(_FIT_DTYPE) - centre)[..., None])[..., 0] + centre + shift
+    return R_new.to(dtype), t_new.to(dtype)
+
+
 def icp(
     model_points: Tensor,
     observed: Tensor,
@@ -319,16 +344,20 @@ def icp(
     rotations: Tensor,
     translations: Tensor,
     *,
+    normals: Optional[Tensor] = None,
     iterations: int = 10,
     keep: float = 0.8,
     min_points: int = 3,
 ) -> RigidFit:
-    """Trimmed point-to-point ICP of model points against observed points, per detection.
+    """Trimmed ICP of model points against observed points, per detection.
 
     Each iteration pairs every observed point with its nearest model point under the current
     pose, drops the ``1 - keep`` fraction of pairs farthest apart (occlusion, background in
-    the mask, depth noise) and re-fits the pose to the rest (:func:`fit_rigid`). The number
-    of iterations is fixed, so a batch stays in step.
+    the mask, depth noise) and re-fits the pose to the rest: point-to-point
+    (:func:`fit_rigid`), or with the observed points' ``normals`` point-to-plane (one
+    Gauss-Newton step of the distances along the normals, which lets the model slide along
+    the surface and converges in far fewer iterations; points with a zero normal are
+    dropped). The number of iterations is fixed, so a batch stays in step.
 
     Convention: see the module docstring.
 
@@ -339,6 +368,8 @@ def icp(
             probability times valid depth).
         rotations (Tensor): ``[K, 3, 3]`` starting rotations.
         translations (Tensor): ``[K, 3]`` starting translations (metres).
+        normals (Tensor, optional): ``[K, N, 3]`` unit normals of the observed points (e.g.
+            :func:`~uni6d_tv.geometry.depth_normals`), zero where unknown.
         iterations (int): ICP steps.
         keep (float): fraction of the weighted pairs kept each step, in ``(0, 1]``.
         min_points (int): fewer weighted observed points keep the starting pose, not valid.
@@ -351,11 +382,20 @@ def icp(
     _check_min_points(min_points)
     if iterations < 0 or not 0 < keep <= 1:
         raise ValueError(f"iterations must be >= 0 and keep in (0, 1], got {iterations} and {keep}")
+    if normals is not None:
+        if normals.shape != observed.shape:
+            raise ValueError(f"normals must be [K, N, 3] like observed {tuple(observed.shape)}, got {tuple(normals.shape)}")
+        weights = weights * (normals.abs().sum(dim=-1) > 0)
     R, t = rotations, translations
     valid = (weights > 0).sum(dim=-1) >= min_points
     for _ in range(iterations):
         matched, distance = nearest_model_points(model_points, R, t, observed)
-        step = fit_rigid(matched, observed, _trimmed(distance, weights, keep), min_points=min_points)
+        kept = _trimmed(distance, weights, keep)
+        if normals is not None:
+            R_step, t_step = _point_to_plane_step(matched, observed, normals, kept, R, t)
+            R, t = torch.where(valid[:, None, None], R_step, R), torch.where(valid[:, None], t_step, t)
+            continue
+        step = fit_rigid(matched, observed, kept, min_points=min_points)
         R = torch.where(step.valid[:, None, None], step.rotations, R)
         t = torch.where(step.valid[:, None], step.translations, t)
     R = torch.where(valid[:, None, None], R, rotations)

@@ -17,7 +17,14 @@ __all__ = ["RTPredictor", "ABCPredictor"]
 
 
 class RTPredictor(nn.Module):
-    """The RT head's two independent branches: a per-class quaternion and translation.
+    """The RT head's two independent branches: a per-class rotation and translation.
+
+    The rotation is the paper's unit quaternion, or with ``rotation_representation="6d"``
+    the continuous 6D representation of Zhou et al. (CVPR 2019, "On the Continuity of
+    Rotation Representations in Neural Networks"): two 3-vectors that Gram-Schmidt turns
+    into the first two columns of ``R`` (:func:`~uni6d_tv.geometry.rotation_6d_to_matrix`).
+    Every quaternion and its negative are one rotation, so no continuous map reaches all
+    rotations through quaternions; the 6D representation has no such seam.
 
     *Convention:* quaternions are ``(w, x, y, z)`` (scalar first) of the rotation ``R`` in
     ``x_cam = R x_obj + t``; translations are ``t`` in metres in the OpenCV camera frame.
@@ -35,7 +42,11 @@ class RTPredictor(nn.Module):
         num_classes (int): number of classes, background included.
         translation_mean (sequence of 3 floats): ``t`` of a zero output, metres.
         translation_scale (sequence of 3 floats): metres per unit of output, per axis (> 0).
+        rotation_representation (str): ``"quaternion"`` (the paper's, ``[K, C, 4]`` outputs) or
+            ``"6d"`` (``[K, C, 6]``). The RoI heads read which from the last dimension.
     """
+
+    _ROTATION_SIZES = {"quaternion": 4, "6d": 6}
 
     def __init__(
         self,
@@ -44,8 +55,13 @@ class RTPredictor(nn.Module):
         *,
         translation_mean: Sequence[float] = (0.0, 0.0, 0.0),
         translation_scale: Sequence[float] = (1.0, 1.0, 1.0),
+        rotation_representation: str = "quaternion",
     ):
         super().__init__()
+        if rotation_representation not in self._ROTATION_SIZES:
+            raise ValueError(
+                f"rotation_representation must be one of {list(self._ROTATION_SIZES)}, got {rotation_representation!r}"
+            )
         mean = torch.as_tensor(translation_mean, dtype=torch.float32)
         scale = torch.as_tensor(translation_scale, dtype=torch.float32)
         if mean.shape != (3,) or scale.shape != (3,) or not bool((scale > 0).all()):
@@ -54,13 +70,18 @@ class RTPredictor(nn.Module):
                 f"got {translation_mean} and {translation_scale}"
             )
         self.num_classes = num_classes
-        self.quaternion = nn.Linear(in_channels, num_classes * 4)
+        self.rotation_representation = rotation_representation
+        size = self._ROTATION_SIZES[rotation_representation]
+        # the quaternion layer keeps its name with either representation: checkpoints load as before
+        self.quaternion = nn.Linear(in_channels, num_classes * size)
         self.translation = nn.Linear(in_channels, num_classes * 3)
         for layer in (self.quaternion, self.translation):
             nn.init.normal_(layer.weight, std=0.001)
             nn.init.zeros_(layer.bias)
         with torch.no_grad():
-            self.quaternion.bias.view(num_classes, 4)[:, 0] = 1.0
+            # the identity rotation: w = 1, or the columns (1, 0, 0) and (0, 1, 0)
+            start = torch.tensor([1.0, 0, 0, 0] if size == 4 else [1.0, 0, 0, 0, 1, 0])
+            self.quaternion.bias.view(num_classes, size)[:] = start
         self.register_buffer("translation_mean", mean)
         self.register_buffer("translation_scale", scale)
 
@@ -71,14 +92,16 @@ class RTPredictor(nn.Module):
             x (Tensor): ``[K, in_channels]`` RoI representations.
 
         Returns:
-            tuple[Tensor, Tensor]: unit quaternions ``[K, num_classes, 4]`` and translations
-            ``[K, num_classes, 3]`` (metres).
+            tuple[Tensor, Tensor]: unit quaternions ``[K, num_classes, 4]`` (or the 6D
+            representation ``[K, num_classes, 6]``) and translations ``[K, num_classes, 3]``
+            (metres).
         """
         x = x.flatten(start_dim=1)
-        quaternions = self.quaternion(x).view(-1, self.num_classes, 4)
-        quaternions = quaternions / quaternions.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        rotations = self.quaternion(x).view(-1, self.num_classes, self._ROTATION_SIZES[self.rotation_representation])
+        if self.rotation_representation == "quaternion":
+            rotations = rotations / rotations.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         translations = self.translation(x).view(-1, self.num_classes, 3)
-        return quaternions, translations * self.translation_scale + self.translation_mean
+        return rotations, translations * self.translation_scale + self.translation_mean
 
 
 class ABCPredictor(nn.Module):

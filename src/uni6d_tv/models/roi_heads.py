@@ -17,7 +17,13 @@ from torch import nn, Tensor
 from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_inference, maskrcnn_loss, RoIHeads
 from torchvision.ops import roi_align
 
-from ..geometry import quaternion_to_rotation_matrix, rotation_matrix_to_quaternion, transform_points
+from ..geometry import (
+    depth_normals,
+    quaternion_to_rotation_matrix,
+    rotation_6d_to_matrix,
+    rotation_matrix_to_quaternion,
+    transform_points,
+)
 from ..pose import POSE_SOURCES, depth_residual, fit_rigid_irls, icp, sample_roi_grid
 
 __all__ = ["POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
@@ -233,8 +239,8 @@ class Uni6DRoIHeads(RoIHeads):
     (:func:`~uni6d_tv.pose.fit_rigid_irls`) of the abc head's object coordinates to the camera
     points ``(x, y, d)`` of the input, sampled on the same RoI grid and weighted by the
     predicted mask and valid depth; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by
-    trimmed ICP (:func:`~uni6d_tv.pose.icp`) of the class's model points against those camera
-    points; ``"auto"`` per detection the candidate with the smallest
+    trimmed point-to-plane ICP (:func:`~uni6d_tv.pose.icp`, the normals from the grid's
+    neighbouring cells) of the class's model points against those camera points; ``"auto"`` per detection the candidate with the smallest
     :func:`~uni6d_tv.pose.depth_residual`. Every detection also gets the RT head's own pose,
     ``rotations_rt`` ``[N, 3, 3]`` and ``translations_rt`` ``[N, 3]``, and ``pose_fallback``
     ``[N]`` bool: True where fewer than 16 grid cells had mask and depth, so the pose is the RT
@@ -246,7 +252,7 @@ class Uni6DRoIHeads(RoIHeads):
     Args:
         rt_head (nn.Module): shared layers on the box RoI-pooled features.
         rt_predictor (nn.Module): maps ``rt_head``'s output to per-class quaternions
-            ``[K, C, 4]`` and translations ``[K, C, 3]`` (see :class:`~uni6d_tv.models.heads.RTPredictor`).
+            ``[K, C, 4]`` (or 6D rotations ``[K, C, 6]``) and translations ``[K, C, 3]`` (see :class:`~uni6d_tv.models.heads.RTPredictor`).
         abc_head (nn.Module): convolutions on the mask RoI-pooled features.
         abc_predictor (nn.Module): maps ``abc_head``'s output to per-class coordinates
             ``[K, C, 3, M, M]`` (see :class:`~uni6d_tv.models.heads.ABCPredictor`).
@@ -507,9 +513,14 @@ class Uni6DRoIHeads(RoIHeads):
             geometry = roi_align(network_input[:, self.rt_input_channels], rois.boxes, pooled.shape[-2:], 1.0, 2)
             pooled = torch.cat([pooled.flatten(1), geometry.flatten(1)], dim=1)
         pose_features = self.rt_head(pooled)
-        quaternions, translations = self.rt_predictor(pose_features)
-        quaternions, translations = _select_class(quaternions, labels), _select_class(translations, labels)
-        rotations = quaternion_to_rotation_matrix(quaternions)
+        rotation_params, translations = self.rt_predictor(pose_features)
+        rotation_params, translations = _select_class(rotation_params, labels), _select_class(translations, labels)
+        if rotation_params.shape[-1] == 6:
+            rotations = rotation_6d_to_matrix(rotation_params)
+            quaternions = rotation_matrix_to_quaternion(rotations)
+        else:
+            quaternions = rotation_params
+            rotations = quaternion_to_rotation_matrix(quaternions)
         if self.training:
             loss = loss_rt(
                 rotations,
@@ -569,8 +580,9 @@ class Uni6DRoIHeads(RoIHeads):
             [torch.full((b.shape[0],), i, dtype=torch.int64, device=b.device) for i, b in enumerate(rois.boxes)]
         )
         mask_prob = F.adaptive_avg_pool2d(torch.cat([r["masks"] for r in result]), grid_size)[:, 0]
-        observed = sample_roi_grid(self._camera_points(network_input), image_index, boxes, grid_size)
-        observed = observed.flatten(2).transpose(1, 2)  # [K, M*M, 3]
+        grid = sample_roi_grid(self._camera_points(network_input), image_index, boxes, grid_size)
+        observed = grid.flatten(2).transpose(1, 2)  # [K, M*M, 3]
+        normals = depth_normals(grid).flatten(2).transpose(1, 2) if uses_icp else None
         weights = mask_prob.flatten(1) * (mask_prob.flatten(1) >= _MASK_THRESHOLD) * (observed[..., 2] > 0)
         rt = (torch.cat([r["rotations_rt"] for r in result]), torch.cat([r["translations_rt"] for r in result]))
         no_fallback = torch.zeros(labels.shape, dtype=torch.bool, device=labels.device)
@@ -588,8 +600,8 @@ class Uni6DRoIHeads(RoIHeads):
             if f"{start}+icp" in sources or ("auto" in sources and start in candidates):
                 R, t, fallback = candidates[start]
                 refined = icp(
-                    model_points, observed, weights, R, t, iterations=_ICP_ITERATIONS, keep=_ICP_KEEP,
-                    min_points=_MIN_FIT_CELLS,
+                    model_points, observed, weights, R, t, normals=normals, iterations=_ICP_ITERATIONS,
+                    keep=_ICP_KEEP, min_points=_MIN_FIT_CELLS,
                 )  # fmt: skip
                 candidates[f"{start}+icp"] = (refined.rotations, refined.translations, fallback | ~refined.valid)
         if "auto" in sources:

@@ -229,6 +229,9 @@ class Uni6D(MaskRCNN):
             the same grid as the features. RoI-Align of the input keeps each cell's original
             coordinates exactly, which the FPN features carry only once trained; the RT head
             learns the translation far sooner (see BENCHMARKS.md). False gives the paper's head.
+        rotation_representation (str): the default RT predictor's rotation output:
+            ``"quaternion"`` (the paper's) or ``"6d"`` (Zhou et al., CVPR 2019: two columns of
+            ``R``, Gram-Schmidt-orthonormalised, continuous over all rotations).
         abc_rois_per_image (int, optional): the abc head trains on at most this many random
             positive RoIs per image (default 32 of the box sampler's up to 128); None trains it
             on all of them, as the mask head. Its loss is an auxiliary one, and on every
@@ -259,6 +262,7 @@ class Uni6D(MaskRCNN):
         abc_head: Optional[nn.Module] = None,
         abc_predictor: Optional[nn.Module] = None,
         rt_input_geometry: bool = True,
+        rotation_representation: str = "quaternion",
         abc_rois_per_image: Optional[int] = 32,
         representation_size: int = 1024,
         mask_head_layers: Sequence[int] = (256, 256, 256, 256),
@@ -317,6 +321,7 @@ class Uni6D(MaskRCNN):
                 num_classes,
                 translation_mean=(0.0, 0.0, channels.depth_mean),
                 translation_scale=(channels.xy_std, channels.xy_std, channels.depth_std),
+                rotation_representation=rotation_representation,
             )
         points = None if object_points is None else _object_points_tensor(object_points, num_classes, num_model_points)
         self.roi_heads = Uni6DRoIHeads(
