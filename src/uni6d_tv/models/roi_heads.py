@@ -611,9 +611,9 @@ class Uni6DRoIHeads(RoIHeads):
             )
             best = residuals.argmin(dim=0)
             rows = torch.arange(best.shape[0], device=best.device)
-            candidates["auto"] = tuple(
-                torch.stack([candidates[s][i] for s in names])[best, rows] for i in range(3)
-            )  # type: ignore[assignment]
+            R, t = (torch.stack([candidates[s][i] for s in names])[best, rows] for i in range(2))
+            # too few cells for any fit: every candidate is the RT pose, which is a fallback
+            candidates["auto"] = (R, t, (weights > 0).sum(dim=-1) < _MIN_FIT_CELLS)
         outputs: Dict[str, Tensor] = {}
         if self.return_pose_candidates:
             for source in POSE_SOURCES:

@@ -1,0 +1,153 @@
+"""Uni6D's pose sources (RT head, abc fit, ICP, auto) and the RT head's 6D rotation option."""
+
+import math
+
+import pytest
+import torch
+
+from test_model import SCENE_A, SCENE_B, render_scene, small_model
+from uni6d_tv.frame import FRAME_LAYOUT
+from uni6d_tv.geometry import quaternion_to_rotation_matrix, rotation_6d_to_matrix
+from uni6d_tv.metrics import rotation_error
+from uni6d_tv.models import POSE_SOURCES, RTPredictor, pose_output_keys
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [render_scene(SCENE_A)[0], render_scene(SCENE_B)[0]]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return small_model().eval()
+
+
+def _is_rotation(R, atol=1e-4):
+    identity = torch.eye(3).expand_as(R)
+    return torch.allclose(R @ R.transpose(-1, -2), identity, atol=atol) and torch.allclose(
+        torch.linalg.det(R), torch.ones(R.shape[0]), atol=atol
+    )
+
+
+@pytest.mark.parametrize("source", POSE_SOURCES)
+def test_every_pose_source_runs_through_the_model(model, frames, source):
+    model.pose_source = source
+    try:
+        with torch.no_grad():
+            outputs = model(frames)
+    finally:
+        model.pose_source = "rt"
+    for out in outputs:
+        n = out["boxes"].shape[0]
+        assert n > 0
+        assert out["rotations"].shape == (n, 3, 3) and out["translations"].shape == (n, 3)
+        assert out["rotations_rt"].shape == (n, 3, 3) and out["translations_rt"].shape == (n, 3)
+        assert out["pose_fallback"].shape == (n,) and out["pose_fallback"].dtype == torch.bool
+        assert out["rotations"].dtype == torch.float32 and torch.isfinite(out["translations"]).all()
+        assert _is_rotation(out["rotations"])
+        # the quaternions are the rotations', w >= 0
+        torch.testing.assert_close(quaternion_to_rotation_matrix(out["quaternions"]), out["rotations"], atol=1e-5, rtol=0)
+        assert (out["quaternions"][:, 0] >= 0).all()
+        assert "obj_coords" not in out  # only with return_obj_coords
+        if source == "rt":
+            torch.testing.assert_close(out["rotations"], out["rotations_rt"], atol=0, rtol=0)
+            assert not out["pose_fallback"].any()
+
+
+def test_candidates_are_each_source_alone(model, frames):
+    """One pass with return_pose_candidates gives what each source gives on its own."""
+    with torch.no_grad():
+        model.return_pose_candidates = True
+        together = model(frames)
+        model.return_pose_candidates = False
+        alone = {}
+        for source in POSE_SOURCES:
+            model.pose_source = source
+            alone[source] = model(frames)
+        model.pose_source = "rt"
+    rt_keys = pose_output_keys("rt")
+    assert rt_keys == ("rotations_rt", "translations_rt", "pose_fallback_rt")
+    for source in POSE_SOURCES:
+        rotations, translations, fallback = pose_output_keys(source)
+        for joint, single in zip(together, alone[source]):
+            torch.testing.assert_close(joint[rotations], single["rotations"], atol=1e-5, rtol=0)
+            torch.testing.assert_close(joint[translations], single["translations"], atol=1e-6, rtol=0)
+            torch.testing.assert_close(joint[fallback], single["pose_fallback"])
+    # the rt candidate and the always-present RT pose are the same
+    torch.testing.assert_close(together[0]["rotations_rt"], alone["rt"][0]["rotations"])
+
+
+def test_without_depth_every_source_falls_back_to_the_rt_pose(model, frames):
+    flat = []
+    for frame in frames:
+        frame = frame.as_subclass(torch.Tensor).clone()
+        frame[FRAME_LAYOUT.depth] = 0.0
+        frame[FRAME_LAYOUT.xy] = 0.0
+        flat.append(frame)
+    model.return_pose_candidates = True
+    try:
+        with torch.no_grad():
+            outputs = model(flat)
+    finally:
+        model.return_pose_candidates = False
+    for out in outputs:
+        for source in POSE_SOURCES[1:]:
+            rotations, translations, fallback = pose_output_keys(source)
+            assert out[fallback].all(), source
+            torch.testing.assert_close(out[rotations], out["rotations_rt"], msg=source)
+            torch.testing.assert_close(out[translations], out["translations_rt"], msg=source)
+
+
+def test_pose_source_is_checked(model):
+    with pytest.raises(ValueError, match="pose_source must be one of"):
+        model.pose_source = "kabsch"
+    with pytest.raises(ValueError, match="no x and y channels"):
+        small_model(channels="rgbd+uv", pose_source="abc")
+    assert small_model(pose_source="abc+icp").pose_source == "abc+icp"
+
+
+def test_rotation_6d_gives_proper_rotations():
+    x = torch.randn(100, 6, generator=torch.Generator().manual_seed(0))
+    R = rotation_6d_to_matrix(x)
+    assert _is_rotation(R)
+    # the representation is the first two columns: a rotation's own columns map back to it
+    torch.testing.assert_close(rotation_6d_to_matrix(torch.cat((R[..., 0], R[..., 1]), dim=-1)), R, atol=1e-5, rtol=0)
+
+
+def test_rt_predictor_6d_starts_at_the_identity_and_rejects_unknown_representations():
+    predictor = RTPredictor(16, 3, rotation_representation="6d")
+    rotations, _ = predictor(torch.zeros(2, 16))
+    assert rotations.shape == (2, 3, 6)
+    torch.testing.assert_close(rotation_6d_to_matrix(rotations), torch.eye(3).expand(2, 3, 3, 3))
+    with pytest.raises(ValueError, match="rotation_representation"):
+        RTPredictor(16, 3, rotation_representation="euler")
+
+
+def test_6d_representation_trains_and_predicts_rotations(frames):
+    frame, target = render_scene(SCENE_A)
+    model = small_model(seed=1, rotation_representation="6d")
+    assert model.roi_heads.rt_predictor.quaternion.out_features == 6 * 3
+    model.train()
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
+    history = []
+    for _ in range(6):
+        losses = model([frame], [target])
+        history.append(losses["loss_rt"].item())
+        optimizer.zero_grad()
+        sum(losses.values()).backward()
+        optimizer.step()
+    assert all(math.isfinite(x) for x in history)
+    assert min(history[-2:]) < 0.8 * history[0], history
+    model.eval()
+    with torch.no_grad():
+        out = model(frames[:1])[0]
+    assert _is_rotation(out["rotations"])
+    torch.testing.assert_close(quaternion_to_rotation_matrix(out["quaternions"]), out["rotations"], atol=1e-5, rtol=0)
+
+
+def test_rotation_error_in_degrees():
+    axis_angle = torch.tensor([[1.0, 0.0, 0.0, 0.0], [math.cos(math.radians(15)), 0.0, math.sin(math.radians(15)), 0.0]])
+    R = quaternion_to_rotation_matrix(axis_angle)
+    torch.testing.assert_close(rotation_error(R, torch.eye(3).expand(2, 3, 3)), torch.tensor([0.0, 30.0]), atol=1e-3, rtol=0)
+    with pytest.raises(ValueError):
+        rotation_error(R[0], R[0])
