@@ -359,7 +359,8 @@ def test_eval_outputs(model, batch):
     for out in outputs:
         n = out["boxes"].shape[0]
         assert n > 0
-        assert set(out) == {"boxes", "labels", "scores", "masks", "rotations", "translations", "quaternions"}
+        assert set(out) == {"boxes", "labels", "scores", "masks", "rotations", "translations", "quaternions",
+                            "rotations_rt", "translations_rt", "pose_fallback"}  # fmt: skip
         shapes = {"rotations": (n, 3, 3), "translations": (n, 3), "quaternions": (n, 4), "masks": (n, 1, 64, 80)}
         for key, shape in shapes.items():
             assert out[key].shape == shape, key

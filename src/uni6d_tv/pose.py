@@ -287,8 +287,14 @@ def nearest_model_points(model_points: Tensor, rotations: Tensor, translations: 
         tuple[Tensor, Tensor]: ``[K, N, 3]`` the nearest model points (object frame) and
         ``[K, N]`` their distances (metres).
     """
-    placed = transform_points(rotations, translations, model_points)
-    distance, index = torch.cdist(observed, placed).min(dim=-1)
+    # about the pose's origin, so the squares below stay object-sized, not a metre's
+    placed = transform_points(rotations, torch.zeros_like(translations), model_points)
+    observed = observed - translations[:, None]
+    # ||o - p||^2 = ||o||^2 - 2 o.p + ||p||^2: the nearest p needs only the last two terms, in
+    # one batched matmul, and the square root is taken of the minimum alone
+    partial = torch.baddbmm(placed.square().sum(dim=-1)[:, None, :], observed, placed.transpose(1, 2), alpha=-2)
+    nearest, index = partial.min(dim=-1)
+    distance = (nearest + observed.square().sum(dim=-1)).clamp_min(0).sqrt()
     return model_points.gather(1, index[..., None].expand(-1, -1, 3)), distance
 
 
