@@ -32,7 +32,7 @@ def synth_data(tmp_path_factory):
 
 def _train_args(data, out, *extra):
     return [
-        "train", "--data", str(data), "--out", str(out), "--arch", "uni6d_resnet18_fpn", "--channels", "rgbd+uv+pe",
+        "train", "--data", str(data), "--out", str(out), "--arch", "uni6d_resnet18_fpn", "--channels", "rgbd+uv+xy+pe",
         "--pe-dim", "8", "--num-points", "32", "--weights-backbone", "none", "--model-kwargs", json.dumps(TINY_MODEL),
         "--epochs", "2", "--batch-size", "2", "--device", "cpu", "--no-progress", *extra,
     ]  # fmt: skip
@@ -70,22 +70,26 @@ def test_synth_train_eval_predict_end_to_end(synth_data, tmp_path, capsys):
 
     evaluation = tmp_path / "eval"
     assert main(["eval", "--data", str(synth_data), "--split", "train_synt", "--checkpoint", str(run / "last.pt"),
-                 "--out", str(evaluation), "--device", "cpu", "--no-progress"]) == 0  # fmt: skip
+                 "--out", str(evaluation), "--device", "cpu", "--no-progress", "--pose-source", "auto"]) == 0  # fmt: skip
     printed = capsys.readouterr().out
     assert "ADD-S AUC" in printed and "ADD(S) AUC" in printed and "all (pooled)" in printed and "COCO segm" in printed
+    assert "pose source auto" in printed and "Every pose source on the same detections" in printed
+    assert all(f"\n{source} " in printed for source in ("rt", "abc", "rt+icp", "abc+icp", "auto"))
     rows = list(csv.DictReader((evaluation / "pose_metrics.csv").open()))
     assert {r["name"] for r in rows} >= {"all (pooled)", "mean over classes"}
     bop_csv = evaluation / "uni6d_synth-train_synt.csv"
     assert bop_csv.read_text().splitlines()[0] == "scene_id,im_id,obj_id,score,R,t,time"
     summary = json.loads((evaluation / "summary.json").read_text())
     assert summary["images"] == 2 and 0.0 <= summary["add_s_auc"] <= 1.0
+    assert summary["pose_source"] == "auto" and set(summary["pose_sources"]) == {"rt", "abc", "rt+icp", "abc+icp", "auto"}
+    assert summary["pose_sources"]["auto"]["add_s_auc"] == summary["add_s_auc"]  # the same detections, scored twice
 
     predictions = tmp_path / "pred"
     scene = synth_data / "train_synt" / "000000"
     assert main(["predict", "--checkpoint", str(run / "last.pt"), "--rgb", str(scene / "rgb" / "000000.png"),
                  "--depth", str(scene / "depth" / "000000.png"), "--K", str(synth_data / "camera.json"),
                  "--depth-scale", "0.0001", "--score-threshold", "0", "--out", str(predictions), "--format", "csv",
-                 "--device", "cpu", "--no-progress"]) == 0  # fmt: skip
+                 "--device", "cpu", "--no-progress", "--pose-source", "abc+icp"]) == 0  # fmt: skip
     assert "predictions:" in capsys.readouterr().out
     rows = list(csv.DictReader((predictions / "predictions.csv").open()))
     assert 1 <= len(rows) <= 4 and {r["image"] for r in rows} == {"000000"}  # box_detections_per_img

@@ -201,6 +201,11 @@ def test_tiny_demo_end_to_end(tmp_path):
         for key in ("add_s_auc", "add_or_add_s_auc", "add_s_accuracy"):
             assert 0.0 <= summary[who][key] <= 1.0 and math.isfinite(summary[who][key])
     assert summary["learned"] == (summary["model"]["add_s_auc"] > summary["baseline"]["add_s_auc"])
+    # one row per pose source, on the same detections; the model's own source among them
+    assert set(summary["pose_sources"]) == {"rt", "abc", "rt+icp", "abc+icp", "auto"}
+    assert summary["pose_sources"][summary["pose_source"]]["add_s_auc"] == summary["model"]["add_s_auc"]
+    assert summary["pose_sources"]["rt"]["ms_added"] == 0
+    assert "Every pose source on the same detections" in text and "Best pose source:" in text
     assert set(summary["coco"]) == {"bbox", "segm"}
     assert summary["seconds"]["total"] > 0
 

@@ -30,8 +30,8 @@ __all__ = ["POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_o
 
 _ABC_SOURCES = ("abc", "abc+icp", "auto")
 
-# the fit's settings (measured in BENCHMARKS.md): IRLS matched RANSAC's accuracy with 30 %
-# outliers at a fifth of its time
+# the fit's settings: on 30 % outliers IRLS matched the accuracy of RANSAC (64 hypotheses) in
+# half its time (measured for issue 10; RANSAC is the better one from about 50 % outliers)
 _MIN_FIT_CELLS = 16
 _MASK_THRESHOLD = 0.5
 _IRLS_ITERATIONS = 10
