@@ -33,6 +33,18 @@ def test_bench_inference_prints_ratio_and_encoding_share(capsys):
     assert re.search(r"encoding share of Uni6D time: \d+\.\d+ %", out)
 
 
+def test_bench_pose_prints_each_source_against_rt(capsys):
+    import bench_pose
+
+    bench_pose.main(["--size", "64x48", "--arch", "resnet18", "--repeats", "1", "--warmup", "0", "--detections", "3",
+                     "--num-classes", "3", "--model-points", "32", "--threads", "1"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert out.startswith("command: ") and "3 detections" in out
+    for source in ("rt", "abc", "rt+icp", "abc+icp", "auto"):
+        assert re.search(rf"^  {re.escape(source)} +\d+\.\d +\d+\.\d +-?\d+\.\d +\d\.\d{{3}}", out, re.MULTILINE), source
+    assert "process CPU clock" in out
+
+
 def test_bench_inference_rejects_cuda_without_a_gpu():
     import bench_inference
     import torch
