@@ -98,6 +98,16 @@ def test_without_depth_every_source_falls_back_to_the_rt_pose(model, frames):
             torch.testing.assert_close(out[translations], out["translations_rt"], msg=source)
 
 
+def test_no_detections_give_empty_poses_from_every_source(frames):
+    model = small_model(box_score_thresh=1.1, return_pose_candidates=True).eval()
+    with torch.no_grad():
+        (out,) = model(frames[:1])
+    assert out["boxes"].shape[0] == 0
+    for source in POSE_SOURCES:
+        rotations, translations, fallback = pose_output_keys(source)
+        assert out[rotations].shape == (0, 3, 3) and out[translations].shape == (0, 3) and out[fallback].shape == (0,)
+
+
 def test_pose_source_is_checked(model):
     with pytest.raises(ValueError, match="pose_source must be one of"):
         model.pose_source = "kabsch"

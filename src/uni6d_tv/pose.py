@@ -172,7 +172,7 @@ def fit_rigid_irls(
     obj, cam, prior = obj_points.to(_FIT_DTYPE), cam_points.to(_FIT_DTYPE), weights.to(_FIT_DTYPE)
     counted = prior > 0
     pose = _kabsch(obj, cam, prior)
-    for _ in range(iterations):
+    for _ in range(iterations if prior.numel() else 0):
         residual = _residuals(pose, obj, cam)
         spread = torch.where(counted, residual, torch.full_like(residual, float("nan"))).nanmedian(dim=-1).values
         spread = (1.4826 * torch.nan_to_num(spread, nan=scale)).clamp_min(scale)
@@ -312,6 +312,8 @@ def _check_icp_inputs(model_points: Tensor, observed: Tensor, weights: Tensor, R
 
 def _trimmed(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
     """``weights`` zeroed beyond each row's ``keep`` quantile of the weighted points' distances."""
+    if weights.numel() == 0:  # quantiles of nothing are an error, not empty
+        return weights
     counted = weights > 0
     masked = torch.where(counted, distance, torch.full_like(distance, float("nan")))
     limit = torch.nan_to_num(masked.nanquantile(keep, dim=-1, keepdim=True), nan=0.0)
