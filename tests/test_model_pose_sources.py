@@ -9,7 +9,7 @@ from test_model import SCENE_A, SCENE_B, render_scene, small_model
 from uni6d_tv.frame import FRAME_LAYOUT
 from uni6d_tv.geometry import quaternion_to_rotation_matrix, rotation_6d_to_matrix
 from uni6d_tv.metrics import rotation_error
-from uni6d_tv.models import POSE_SOURCES, RTPredictor, pose_output_keys
+from uni6d_tv.models import DEFAULT_POSE_SOURCE, POSE_SOURCES, RTPredictor, pose_output_keys
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +36,7 @@ def test_every_pose_source_runs_through_the_model(model, frames, source):
         with torch.no_grad():
             outputs = model(frames)
     finally:
-        model.pose_source = "rt"
+        model.pose_source = None
     for out in outputs:
         n = out["boxes"].shape[0]
         assert n > 0
@@ -64,7 +64,7 @@ def test_candidates_are_each_source_alone(model, frames):
         for source in POSE_SOURCES:
             model.pose_source = source
             alone[source] = model(frames)
-        model.pose_source = "rt"
+        model.pose_source = None
     rt_keys = pose_output_keys("rt")
     assert rt_keys == ("rotations_rt", "translations_rt", "pose_fallback_rt")
     for source in POSE_SOURCES:
@@ -106,6 +106,15 @@ def test_no_detections_give_empty_poses_from_every_source(frames):
     for source in POSE_SOURCES:
         rotations, translations, fallback = pose_output_keys(source)
         assert out[rotations].shape == (0, 3, 3) and out[translations].shape == (0, 3) and out[fallback].shape == (0,)
+
+
+def test_default_pose_source_is_the_measured_one_where_the_model_can_fit(model):
+    assert DEFAULT_POSE_SOURCE == "rt+icp" and model.pose_source == DEFAULT_POSE_SOURCE
+    assert small_model(channels="rgbd+uv").pose_source == "rt"  # no camera points to fit to
+    assert small_model(object_points=None).pose_source == "rt"  # no model points for ICP
+    model.pose_source = "abc"
+    model.pose_source = None
+    assert model.pose_source == DEFAULT_POSE_SOURCE
 
 
 def test_pose_source_is_checked(model):

@@ -5,7 +5,7 @@ Importing this package registers ``uni6d_resnet50_fpn`` and ``uni6d_resnet18_fpn
 """
 
 from .heads import ABCPredictor, RTPredictor
-from .roi_heads import loss_abc, loss_rt, pose_output_keys, POSE_SOURCES, project_obj_coords_on_boxes, Uni6DRoIHeads
+from .roi_heads import DEFAULT_POSE_SOURCE, loss_abc, loss_rt, pose_output_keys, POSE_SOURCES, project_obj_coords_on_boxes, Uni6DRoIHeads
 from .transform import Uni6DTransform
 from .uni6d import (
     LOSS_WEIGHT_GROUPS,
@@ -31,5 +31,6 @@ __all__ = [
     "project_obj_coords_on_boxes",
     "LOSS_WEIGHT_GROUPS",
     "POSE_SOURCES",
+    "DEFAULT_POSE_SOURCE",
     "pose_output_keys",
 ]

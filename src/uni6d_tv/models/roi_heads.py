@@ -26,9 +26,15 @@ from ..geometry import (
 )
 from ..pose import POSE_SOURCES, depth_residual, fit_rigid_irls, icp, sample_roi_grid
 
-__all__ = ["POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
+__all__ = ["DEFAULT_POSE_SOURCE", "POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
 
 _ABC_SOURCES = ("abc", "abc+icp", "auto")
+
+#: The pose source of a model built without one (where it has the xy channels and model
+#: points): on the demo's held-out images it took ADD-S < 2 cm from 10 % (RT head) to 62 %
+#: for 5 % more CPU time at 640x480 with 20 detections; "auto" scored higher still (71 %)
+#: for 23 % (BENCHMARKS.md).
+DEFAULT_POSE_SOURCE = "rt+icp"
 
 # the fit's settings: on 30 % outliers IRLS matched the accuracy of RANSAC (64 hypotheses) in
 # half its time (measured for issue 10; RANSAC is the better one from about 50 % outliers)
@@ -266,7 +272,9 @@ class Uni6DRoIHeads(RoIHeads):
             network input (:class:`~uni6d_tv.models.Uni6D` passes it).
         abc_rois_per_image (int, optional): in training, the abc head runs on at most this many
             of each image's positive RoIs, drawn at random; None runs it on all of them.
-        pose_source (str): one of :data:`POSE_SOURCES`, see above.
+        pose_source (str, optional): one of :data:`POSE_SOURCES`, see above; None (default)
+            is :data:`DEFAULT_POSE_SOURCE` where the model has ``point_channels`` and
+            ``object_points``, else ``"rt"``.
         return_pose_candidates (bool): also return every pose source's candidate.
         point_channels (sequence of 3 (int, float, float), optional): for each of the camera
             point's ``x``, ``y`` and ``d``, the network input channel holding it and that
@@ -300,7 +308,7 @@ class Uni6DRoIHeads(RoIHeads):
         return_obj_coords: bool = False,
         rt_input_channels: Sequence[int] = (),
         abc_rois_per_image: Optional[int] = None,
-        pose_source: str = "rt",
+        pose_source: Optional[str] = None,
         return_pose_candidates: bool = False,
         point_channels: Optional[Sequence[Tuple[int, float, float]]] = None,
     ):
@@ -343,11 +351,20 @@ class Uni6DRoIHeads(RoIHeads):
 
     @property
     def pose_source(self) -> str:
-        """Where the inference poses come from: one of :data:`POSE_SOURCES`."""
-        return self._pose_source
+        """Where the inference poses come from: one of :data:`POSE_SOURCES`.
+
+        Unset (None), it is :data:`DEFAULT_POSE_SOURCE` where the model has the camera-point
+        channels and model points, else ``"rt"``.
+        """
+        if self._pose_source is not None:
+            return self._pose_source
+        return DEFAULT_POSE_SOURCE if self.point_channels is not None and self.object_points is not None else "rt"
 
     @pose_source.setter
-    def pose_source(self, value: str) -> None:
+    def pose_source(self, value: Optional[str]) -> None:
+        if value is None:
+            self._pose_source = None
+            return
         if value not in POSE_SOURCES:
             raise ValueError(f"pose_source must be one of {list(POSE_SOURCES)}, got {value!r}")
         if value != "rt" and self.point_channels is None:

@@ -211,8 +211,11 @@ class Uni6D(MaskRCNN):
         loss_weights (dict[str, float], optional): initial loss weights, keys of
             :meth:`set_loss_weights`; each defaults to 1.
         return_obj_coords (bool): also run the abc head at inference.
-        pose_source (str): where inference poses come from (see above): ``"rt"``, ``"abc"``,
-            ``"rt+icp"``, ``"abc+icp"`` or ``"auto"``.
+        pose_source (str, optional): where inference poses come from (see above): ``"rt"``,
+            ``"abc"``, ``"rt+icp"``, ``"abc+icp"`` or ``"auto"``. None (default) is
+            ``"rt+icp"`` (``uni6d_tv.models.DEFAULT_POSE_SOURCE``, chosen by measurement, see
+            BENCHMARKS.md) where the model has the ``xy`` channels and ``object_points``, else
+            ``"rt"``; ``pose_source="rt"`` is the paper's path, with no post-processing.
         return_pose_candidates (bool): also return every pose source's candidate, so that one
             pass scores them all.
         rt_head (nn.Module, optional): RT head shared layers, on ``[K, (C + G) * R * R]``: the
@@ -255,7 +258,7 @@ class Uni6D(MaskRCNN):
         num_model_points: int = 500,
         loss_weights: Optional[Mapping] = None,
         return_obj_coords: bool = False,
-        pose_source: str = "rt",
+        pose_source: Optional[str] = None,
         return_pose_candidates: bool = False,
         rt_head: Optional[nn.Module] = None,
         rt_predictor: Optional[nn.Module] = None,
@@ -404,7 +407,7 @@ class Uni6D(MaskRCNN):
         return self.roi_heads.pose_source
 
     @pose_source.setter
-    def pose_source(self, value: str) -> None:
+    def pose_source(self, value: Optional[str]) -> None:
         self.roi_heads.pose_source = value
 
     @property
