@@ -96,6 +96,8 @@ class DemoSettings:
             CPU time that more steps use better).
         mask_head_layers (tuple[int, ...]): 3x3 convolution widths of the mask and abc heads.
         eval_points (int): points per object the metrics evaluate ADD / ADD-S on.
+        rotation_representation (str): the RT head's rotation output, ``"quaternion"`` (the
+            paper's) or ``"6d"``.
         num_overlays (int): test images drawn as overlay PNGs.
         workers (int, optional): processes for data generation and loading; default all cores.
     """
@@ -121,6 +123,7 @@ class DemoSettings:
     representation_size: int = 256
     mask_head_layers: Tuple[int, ...] = (128, 128)
     eval_points: int = 1000
+    rotation_representation: str = "quaternion"
     num_overlays: int = 6
     workers: Optional[int] = None
 
@@ -466,6 +469,7 @@ def run_demo(
             "box_batch_size_per_image": settings.box_batch_size_per_image,
             "representation_size": settings.representation_size,
             "mask_head_layers": list(settings.mask_head_layers),
+            "rotation_representation": settings.rotation_representation,
             "box_detections_per_img": 2 * len(objects),
         },
     )
