@@ -202,6 +202,11 @@ def test_tiny_demo_end_to_end(tmp_path):
         for key in ("add_s_auc", "add_or_add_s_auc", "add_s_accuracy"):
             assert 0.0 <= summary[who][key] <= 1.0 and math.isfinite(summary[who][key])
     assert summary["learned"] == (summary["model"]["add_s_auc"] > summary["baseline"]["add_s_auc"])
+    # one row per pose source, on the same detections; the model's own source among them
+    assert set(summary["pose_sources"]) == {"rt", "abc", "rt+icp", "abc+icp", "auto"}
+    assert summary["pose_sources"][summary["pose_source"]]["add_s_auc"] == summary["model"]["add_s_auc"]
+    assert summary["pose_sources"]["rt"]["ms_added"] == 0
+    assert "Every pose source on the same detections" in text and "Best pose source:" in text
     assert set(summary["coco"]) == {"bbox", "segm"}
     assert 0.0 <= summary["bop"]["bop_ar"] <= 1.0 and "AR_MSSD" in text
     assert summary["seconds"]["total"] > 0
@@ -210,7 +215,10 @@ def test_tiny_demo_end_to_end(tmp_path):
     assert (out / "results.txt").read_text().strip() == text.strip()
     header = (out / "results_model.csv").read_text().splitlines()[0]
     assert header.startswith("name,class_id,symmetric,count,misses,add_s_auc")
-    assert (out / "bop_results_uni6d-demo.csv").read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
+    from uni6d_tv.metrics import bop_results_filename
+
+    assert bop_results_filename("uni6d-demo", "data", "train_synt") == demo._BOP_RESULTS_NAME
+    assert (out / demo._BOP_RESULTS_NAME).read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
 
     overlays = sorted((out / "overlays").glob("*.png"))
     assert len(overlays) == TINY["num_overlays"] == len(summary["overlays"])

@@ -128,7 +128,9 @@ def test_compiled_model_matches_eager(frames):
     """torch.compile captures the whole model (TorchDynamo, with the eager backend: inductor's
     code generation adds minutes of CPU, see BENCHMARKS.md, and is torch's to test)."""
     torch._dynamo.reset()
-    model = small_model().eval()
+    # the RT head's poses: ICP's nearest neighbours can flip on the last bit that conv1's
+    # cache changes (below), which no tolerance of the network's own outputs covers
+    model = small_model(pose_source="rt").eval()
     compiled = torch.compile(model, backend="eager")
     with torch.no_grad():
         expected, got = model([frames[1]])[0], compiled([frames[1]])[0]

@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
-from .engine.cli_common import add_command_parser, json_object, positive_int
+from .engine.cli_common import add_command_parser, add_pose_source_argument, json_object, positive_int
 
 if TYPE_CHECKING:
     import torch
@@ -54,6 +54,8 @@ DEMO_OBJECTS = ("003_cracker_box", "005_tomato_soup_can", "006_mustard_bottle", 
 _DATA, _TRAIN, _OVERLAYS = "data", "train", "overlays"
 _SPLIT = "train_synt"
 _TRAIN_SCENE, _TEST_SCENE = 0, 1
+# metrics.bop_results_filename("uni6d-demo", "data", "train_synt"): METHOD_DATASET-SPLIT-TYPE
+_BOP_RESULTS_NAME = "uni6d-demo_data-train-synt.csv"
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,8 @@ class DemoSettings:
             CPU time that more steps use better).
         mask_head_layers (tuple[int, ...]): 3x3 convolution widths of the mask and abc heads.
         eval_points (int): points per object the metrics evaluate ADD / ADD-S on.
+        rotation_representation (str): the RT head's rotation output, ``"quaternion"`` (the
+            paper's) or ``"6d"``.
         num_overlays (int): test images drawn as overlay PNGs.
         workers (int, optional): processes for data generation and loading; default all cores.
     """
@@ -121,6 +125,7 @@ class DemoSettings:
     representation_size: int = 256
     mask_head_layers: Tuple[int, ...] = (128, 128)
     eval_points: int = 1000
+    rotation_representation: str = "quaternion"
     num_overlays: int = 6
     workers: Optional[int] = None
 
@@ -330,6 +335,10 @@ class DemoResult:
         seconds (dict[str, float]): wall time of each stage and in total.
         learned (bool): whether the model's ADD-S AUC beats the baseline's.
         report_text (str): the printed results.
+        pose_source (str): the model's pose source, whose numbers ``model`` holds.
+        pose_sources (dict[str, dict[str, float]]): every pose source's headline numbers on
+            the same detections, with ``ms_added`` (ms per image over the RT head, measured)
+            and ``fallbacks``.
     """
 
     out_dir: Path
@@ -341,6 +350,8 @@ class DemoResult:
     seconds: Dict[str, float]
     learned: bool
     report_text: str = field(repr=False, default="")
+    pose_source: str = "rt"
+    pose_sources: Dict[str, Dict[str, float]] = field(default_factory=dict)
 
 
 def _outputs(out_dir: Path) -> Dict[str, Path]:
@@ -353,7 +364,7 @@ def _outputs(out_dir: Path) -> Dict[str, Path]:
         "table_markdown": out_dir / "results.md",
         "table_csv_model": out_dir / "results_model.csv",
         "table_csv_baseline": out_dir / "results_baseline.csv",
-        "bop_results": out_dir / "bop_results_uni6d-demo.csv",
+        "bop_results": out_dir / _BOP_RESULTS_NAME,
         "summary": out_dir / "summary.json",
         "overlays": out_dir / _OVERLAYS,
     }
@@ -394,6 +405,7 @@ def run_demo(
     device: str = "cpu",
     overwrite: bool = False,
     progress: bool = True,
+    pose_source: Optional[str] = None,
 ) -> DemoResult:
     """Synthesise, train, evaluate against the baseline, and write the results.
 
@@ -401,7 +413,7 @@ def run_demo(
     the training set, the following scenes the test set), ``train/`` (``last.pt``,
     ``log.jsonl``), ``results.txt`` / ``results.md`` (model and baseline tables),
     ``results_model.csv`` / ``results_baseline.csv`` (per-object rows),
-    ``bop_results_uni6d-demo.csv``, ``summary.json`` and ``overlays/*.png`` (ground truth, model
+    ``uni6d-demo_data-train-synt.csv`` (BOP results, named as the BOP toolkit parses them), ``summary.json`` and ``overlays/*.png`` (ground truth, model
     and baseline side by side).
 
     Args:
@@ -411,6 +423,9 @@ def run_demo(
         device (str): where the model trains and runs (``"cpu"``, ``"cuda"``, ...).
         overwrite (bool): replace the outputs of an earlier demo in ``out_dir``.
         progress (bool): report each stage and show progress bars on stderr.
+        pose_source (str, optional): the trained model's pose source (``"rt"``, ``"abc"``,
+            ``"rt+icp"``, ``"abc+icp"``, ``"auto"``); default the model's. Every source is
+            scored either way.
 
     Returns:
         DemoResult: the numbers and the paths.
@@ -483,6 +498,7 @@ def run_demo(
             "box_batch_size_per_image": settings.box_batch_size_per_image,
             "representation_size": settings.representation_size,
             "mask_head_layers": list(settings.mask_head_layers),
+            "rotation_representation": settings.rotation_representation,
             "box_detections_per_img": 2 * len(objects),
         },
     )
@@ -515,6 +531,8 @@ def run_demo(
         metadata={"class_names": class_names, "obj_ids": {v: k for k, v in label_map.items()}},
     )
     seconds["train"] = time.perf_counter() - phase
+    if pose_source is not None:
+        model.pose_source = pose_source
 
     # 3. evaluation of the model and of the baseline on the same detections
     _log(f"[3/4] evaluating on {len(test_data)} held-out images", progress)
@@ -528,7 +546,7 @@ def run_demo(
     _log("[4/4] writing the tables and overlays", progress)
     phase = time.perf_counter()
     overlays = _write_overlays(paths["overlays"], test_data, scores["outputs"], baseline, scores["eval_points"],
-                               class_names, settings.num_overlays)  # fmt: skip
+                               class_names, settings.num_overlays, pose_source=model.pose_source)  # fmt: skip
     seconds["outputs"] = time.perf_counter() - phase
     seconds["total"] = time.perf_counter() - started
     result = DemoResult(
@@ -540,6 +558,11 @@ def run_demo(
         coco=scores["coco"],
         seconds=seconds,
         learned=scores["model"].pooled.add_s_auc > scores["baseline"].pooled.add_s_auc,
+        pose_source=model.pose_source,
+        pose_sources={
+            row.source: {**row.report.summary(), "ms_added": row.ms_added, "fallbacks": row.fallbacks}
+            for row in scores["pose_sources"]
+        },
     )
     result.report_text = _write_reports(result, scores, settings, fit_result, source, len(test_data), seed)
     return result
@@ -554,6 +577,10 @@ def _plain_target(target: Mapping[str, Any]) -> Dict[str, Any]:
     return {k: (v.as_subclass(Tensor) if isinstance(v, Tensor) else v) for k, v in target.items()}
 
 
+# batches of test images the pose sources are timed on (each source runs on them 4 times)
+_TIMING_BATCHES = 2
+
+
 def _evaluate(
     model: torch.nn.Module,
     test_data: InMemoryDataset,
@@ -565,7 +592,11 @@ def _evaluate(
     device: str,
     seed: int,
 ) -> Dict[str, Any]:
-    """Pose reports of the model and the baseline, COCO statistics and BOP results, in one pass.
+    """Pose reports of the model, of each of its pose sources and of the baseline, COCO
+    statistics and BOP results.
+
+    One pass with the model's pose source, and one with every source's candidate on the same
+    detections; the time each source adds is measured on the first test batches.
 
     The metrics use ``settings.eval_points`` mesh vertices per object, drawn with ``seed``,
     which keeps exact ADD-S cheap on the CPU.
@@ -574,7 +605,7 @@ def _evaluate(
     from torch.utils.data import DataLoader
 
     from .engine.data import collate_fn
-    from .engine.evaluate import DatasetClasses, pose_evaluator
+    from .engine.evaluate import DatasetClasses, PoseSourceComparison, pose_evaluator, time_pose_sources
     from .engine.overlay import intrinsics_from_frame
     from .metrics import BopScorer, CocoEvaluator, bop_results_from_prediction, load_bop_images
 
@@ -586,6 +617,8 @@ def _evaluate(
     }
     classes = replace(classes, eval_points=eval_points, names=dict(class_names))
     model_poses, baseline_poses = pose_evaluator(classes), pose_evaluator(classes)
+    comparison = PoseSourceComparison(classes)
+    timing_batches: List[List[Tensor]] = []
     coco = CocoEvaluator(iou_types=("bbox", "segm"))
     bop_results: List[Any] = []
     kept_outputs: List[Dict[str, Tensor]] = []
@@ -598,6 +631,12 @@ def _evaluate(
         elapsed = (time.perf_counter() - started) / len(frames)
         outputs = [{k: v.cpu() for k, v in out.items()} for out in outputs]
         targets = [_plain_target(t) for t in targets]
+        model.return_pose_candidates = True
+        candidates = model([frame.to(device) for frame in frames])
+        model.return_pose_candidates = False
+        comparison.update([{k: v.cpu() for k, v in out.items()} for out in candidates], targets)
+        if len(timing_batches) < _TIMING_BATCHES:
+            timing_batches.append([frame.to(device) for frame in frames])
         baseline_outputs = [baseline(out, intrinsics_from_frame(frame)) for out, frame in zip(outputs, frames)]
         model_poses.update(outputs, targets)
         baseline_poses.update(baseline_outputs, targets)
@@ -610,6 +649,7 @@ def _evaluate(
         kept_outputs += outputs[: max(0, settings.num_overlays - len(kept_outputs))]
     return {
         "model": model_poses.compute(),
+        "pose_sources": comparison.compute(time_pose_sources(model, timing_batches)),
         "baseline": baseline_poses.compute(),
         "coco": coco.compute(),
         "bop_results": bop_results,
@@ -723,8 +763,30 @@ def _comparison_rows(result: DemoResult) -> List[Tuple[str, str, str]]:
     return rows
 
 
+def _best_source_line(result: DemoResult) -> str:
+    """The best pose source (by ADD(S) AUC, then ADD-S AUC) against the baseline."""
+    if not result.pose_sources:
+        return ""
+    best = max(result.pose_sources, key=lambda s: (result.pose_sources[s]["add_or_add_s_auc"], result.pose_sources[s]["add_s_auc"]))
+    scores, baseline = result.pose_sources[best], result.baseline
+    parts = [
+        f"{name} {100 * scores[key]:.2f} vs {100 * baseline[key]:.2f}"
+        for name, key in (("ADD-S AUC", "add_s_auc"), ("ADD(S) AUC", "add_or_add_s_auc"),
+                          ("ADD-S < 2 cm", "add_s_accuracy"), ("ADD(S) < 0.1 d", "add_or_add_s_accuracy"))
+    ]  # fmt: skip
+    return (
+        f"Best pose source: {best} (+{scores['ms_added']:.1f} ms per image over rt) against the baseline: "
+        + ", ".join(parts) + "."
+    )
+
+
 def _verdict(result: DemoResult) -> str:
     model, baseline = 100 * result.model["add_s_auc"], 100 * result.baseline["add_s_auc"]
+    best = _best_source_line(result)
+    return _model_verdict(result, model, baseline) + (f"\n{best}" if best else "")
+
+
+def _model_verdict(result: DemoResult, model: float, baseline: float) -> str:
     if result.learned:
         return (
             f"The model beats the baseline: ADD-S AUC {model:.2f} vs {baseline:.2f} "
@@ -765,6 +827,7 @@ def _write_reports(
     """Write the tables, the CSVs, the BOP results and the summary; return the printed text."""
     import torch
 
+    from .engine.evaluate import pose_source_table
     from .metrics import write_bop_results
 
     paths = result.paths
@@ -790,6 +853,8 @@ def _write_reports(
         f"detection (COCO, model): bbox mAP {100 * coco['bbox']['AP']:.1f} (AP50 {100 * coco['bbox']['AP50']:.1f}), "
         f"segm mAP {100 * coco['segm']['AP']:.1f} (AP50 {100 * coco['segm']['AP50']:.1f})"
     )
+    source_rows = scores["pose_sources"]
+    verdict_markdown = "\n\n".join(f"**{line}**" for line in _verdict(result).splitlines())
     times = ", ".join(f"{name} {_duration(value)}" for name, value in result.seconds.items())
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
     times += f" ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load:.1f} at the end)"
@@ -798,7 +863,9 @@ def _write_reports(
     text = "\n".join(
         [title, *context, "",
          f"Pose accuracy on the held-out images, pooled over {instances} objects (scores in %; AUC over 0-10 cm):",
-         *comparison, "", _verdict(result), "",
+         *comparison, f"(Uni6D: pose source {result.pose_source})", "",
+         "Every pose source on the same detections (pooled, %; +ms/image over the RT head, measured):",
+         pose_source_table(source_rows), _verdict(result), "",
          "Uni6D per object (* = symmetric, scored with ADD-S):", model_report.to_text(),
          "Baseline per object:", baseline_report.to_text(),
          f"Uni6D, {scores['bop'].to_text()}",
@@ -810,7 +877,9 @@ def _write_reports(
         [f"# {title}", "", *[f"- {line}" for line in context], "",
          f"## Pose accuracy, pooled over {instances} objects (%, AUC over 0-10 cm)", "",
          "| metric | Uni6D | baseline |", "| --- | ---: | ---: |", *[f"| {n} | {m} | {b} |" for n, m, b in rows], "",
-         f"**{_verdict(result)}**", "", "## Uni6D per object", "", model_report.to_markdown(),
+         f"Uni6D's pose source: {result.pose_source}.", "", "## Every pose source, same detections", "",
+         pose_source_table(source_rows, markdown=True), "",
+         verdict_markdown, "", "## Uni6D per object", "", model_report.to_markdown(),
          "## Baseline per object", "", baseline_report.to_markdown(),
          "## Uni6D, BOP 2019 average recall (%)", "", scores["bop"].to_markdown(), f"{detection}", "", f"Times: {times}.", ""]  # fmt: skip
     )
@@ -818,11 +887,14 @@ def _write_reports(
     paths["table_markdown"].write_text(markdown)
     model_report.to_csv(paths["table_csv_model"])
     baseline_report.to_csv(paths["table_csv_baseline"])
-    write_bop_results(paths["bop_results"], scores["bop_results"])
+    if scores["bop_results"]:  # the BOP toolkit rejects a results file without estimates
+        write_bop_results(paths["bop_results"], scores["bop_results"])
     summary = {
         "model": result.model,
         "baseline": result.baseline,
         "learned": result.learned,
+        "pose_source": result.pose_source,
+        "pose_sources": result.pose_sources,
         "coco": coco,
         "bop": scores["bop"].as_json(),
         "seconds": result.seconds,
@@ -868,6 +940,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch threads (default: the cores other processes leave idle, at least 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in --out")
+    add_pose_source_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide stage messages and progress bars")
     # any DemoSettings field as JSON, for experiments and tests (not a user-facing option)
     parser.add_argument("--settings", metavar="JSON", default=None, help=argparse.SUPPRESS)
@@ -937,6 +1010,7 @@ def run(args: argparse.Namespace) -> int:
             device=args.device,
             overwrite=args.overwrite,
             progress=not args.no_progress,
+            pose_source=args.pose_source,
         )
     except (PermissionError, NotADirectoryError) as exc:
         raise ValueError(str(exc)) from exc

@@ -21,10 +21,11 @@ quaternions ``[N, 4]`` ``(w, x, y, z)``, and obj_coords ``[N, 3, M, M]`` when th
 returns them.
 """
 
+import contextlib
 import os
 import warnings
 from pathlib import Path
-from typing import Dict, Tuple, Union
+from typing import Dict, Iterator, Tuple, Union
 
 import torch
 from torch import nn, Tensor
@@ -37,6 +38,10 @@ DETECTION_OUTPUTS = ("boxes", "labels", "scores", "masks", "rotations", "transla
 
 class TensorOutputs(nn.Module):
     """A Uni6D model as a function of one frame returning a tuple of tensors.
+
+    Its poses are the RT head's (``pose_source="rt"``, the paper's path), whatever the model's
+    ``pose_source``: the fits and ICP of the other sources use operators that ONNX lacks and
+    shapes that a trace freezes.
 
     Args:
         model (Uni6D): the model, in eval mode when it runs.
@@ -60,8 +65,25 @@ class TensorOutputs(nn.Module):
         Returns:
             tuple[Tensor, ...]: the detections' tensors, in the order of ``output_names``.
         """
-        (detections,) = self.model([frame])
+        with _rt_head_poses(self.model):
+            (detections,) = self.model([frame])
         return tuple(detections[name] for name in self.output_names)
+
+
+@contextlib.contextmanager
+def _rt_head_poses(model: nn.Module) -> Iterator[None]:
+    """The model returns the RT head's poses (``pose_source="rt"``) inside the block.
+
+    The fits and ICP of the other pose sources use operators that ONNX lacks (SVD,
+    quantiles) and shapes that tracing freezes, so the exported graph is the paper's path.
+    """
+    heads = model.roi_heads
+    saved = heads._pose_source  # None (the default) is restored as None
+    heads.pose_source = "rt"
+    try:
+        yield
+    finally:
+        heads.pose_source = saved
 
 
 def _plain(frame: Tensor) -> Tensor:
@@ -81,7 +103,9 @@ def export_onnx(
     """Export the model's inference path to an ONNX file through :class:`TensorOutputs`.
 
     The graph takes one frame ``"frame"`` ``[8, H, W]`` of any ``H, W`` and returns one output
-    per name of ``TensorOutputs.output_names``, each with a dynamic detection count ``N``. The
+    per name of ``TensorOutputs.output_names``, each with a dynamic detection count ``N``. Its
+    poses are the RT head's (``pose_source="rt"``, the paper's path), whatever the model's
+    ``pose_source``: the fits and ICP use operators that ONNX lacks. The
     model's thresholds (score, NMS, detections per image) and sizes (``min_size``,
     ``max_size``) are constants of the graph, as in torchvision's ONNX export of Mask R-CNN.
 
@@ -125,7 +149,8 @@ def compare_onnx(path: Union[str, os.PathLike], model: nn.Module, frame: Tensor)
         frame (Tensor): ``[8, H, W]`` ``encode_rgbd`` frame, of any size.
 
     Returns:
-        dict[str, float]: per output, the largest absolute difference (0.0 for no detections).
+        dict[str, float]: per output, the largest absolute difference (0.0 for no detections),
+        against the eager model's RT-head poses, as exported.
 
     Raises:
         ImportError: onnxruntime is not installed.

@@ -88,6 +88,32 @@ def json_object(text: str, option: str, *, expected: str = "a JSON object") -> D
     return value
 
 
+def pose_source(text: str) -> str:
+    """argparse type of ``--pose-source``: one of :data:`uni6d_tv.pose.POSE_SOURCES`.
+
+    The list is read when a value is parsed, not when the parser is built, so that building
+    the ``uni6d`` parser imports no torch.
+    """
+    from ..pose import POSE_SOURCES
+
+    if text not in POSE_SOURCES:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(POSE_SOURCES)}, got {text!r}")
+    return text
+
+
+def add_pose_source_argument(parser: argparse.ArgumentParser) -> None:
+    """``--pose-source``: where the model's poses come from (default: the checkpoint model's)."""
+    parser.add_argument(
+        "--pose-source",
+        type=pose_source,
+        default=None,
+        metavar="SOURCE",
+        help="where the poses come from: rt (the RT head, no post-processing), abc (rigid fit to the abc head's "
+        "object coordinates), rt+icp / abc+icp (refined by ICP against the depth), auto (per detection the one "
+        "that agrees best with the depth); default the model's",
+    )
+
+
 def add_dataset_arguments(parser: argparse.ArgumentParser, *, split: Optional[str], required: bool = True) -> None:
     """``--data``, ``--split``, ``--dataset-format``, ``--models-dir`` and ``--skip-bad-frames``.
 

@@ -15,6 +15,7 @@ from .cli_common import (
     add_dataset_arguments,
     choose_split,
     finite_float,
+    add_pose_source_argument,
     open_dataset,
     output_folder,
     resolve_device,
@@ -69,6 +70,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="BOP model folder the metrics use; default: models_eval when the dataset has it, "
                              "else the --models-dir models")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_pose_source_argument(parser)
+    parser.add_argument(
+        "--no-pose-source-table",
+        action="store_true",
+        help="skip the table that scores every pose source on the same detections (it costs a second pass)",
+    )
     parser.set_defaults(func=run)
     return parser
 
@@ -89,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ..metrics import COCO_STAT_NAMES, bop_results_filename, write_bop_coco_results, write_bop_results
     from .checkpoint import load_model
-    from .evaluate import DatasetClasses, evaluate
+    from .evaluate import DatasetClasses, evaluate, pose_source_table
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
     metric_sets = _metric_sets(args.metrics, args.dataset_format)
@@ -101,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
     bop_name = bop_results_filename(args.method, dataset_name, Path(split).name)
     device = resolve_device(args.device)
     model, spec, checkpoint = load_model(args.checkpoint, arch_prefix="uni6d")
+    if args.pose_source is not None:
+        model.pose_source = args.pose_source
+    compare = not args.no_pose_source_table and model.roi_heads.point_channels is not None
     obj_ids = (checkpoint.get("metadata") or {}).get("obj_ids")
     label_map = {int(obj_id): int(label) for label, obj_id in obj_ids.items()} if obj_ids else None
     dataset = open_dataset(
@@ -140,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         score_threshold=args.score_threshold,
         image_keys=getattr(dataset, "image_keys", None),
         progress=not args.no_progress,
+        compare_pose_sources=compare,
     )
 
     bop_scores = None
@@ -176,6 +187,14 @@ def run(args: argparse.Namespace) -> int:
     }
     if bop_scores is not None:
         summary["bop_per_object"] = bop_scores.as_dicts()
+    summary["pose_source"] = model.pose_source
+    if result.pose_sources:
+        summary["pose_sources"] = {
+            row.source: {**row.report.summary(), "ms_added": row.ms_added, "fallbacks": row.fallbacks}
+            for row in result.pose_sources
+        }
+        (out / "pose_sources.md").write_text(pose_source_table(result.pose_sources, markdown=True))
+        written["pose sources (Markdown)"] = out / "pose_sources.md"
     (out / "summary.json").write_text(json.dumps(_json_ready(summary), indent=2) + "\n")
     written["summary"] = out / "summary.json"
 
@@ -186,7 +205,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"\n{bop_scores.to_text()}")
     for iou_type, stats in result.coco.items():
         print(f"COCO {iou_type:<4} " + "  ".join(f"{k} {100 * stats[k]:.1f}" for k in COCO_STAT_NAMES[:3]))
-    print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}")
+    print(f"{len(evaluated)} images, {1000 * result.seconds_per_image:.1f} ms per image on {device}, "
+          f"pose source {model.pose_source}")
+    if result.pose_sources:
+        print("Every pose source on the same detections (pooled; +ms/image over the RT head, measured):")
+        print(pose_source_table(result.pose_sources), end="")
     skipped = getattr(dataset, "skipped_frames", [])
     if skipped:
         print(f"skipped {len(skipped)} bad frames (--skip-bad-frames; named in the warnings above): not scored")

@@ -170,7 +170,20 @@ class Uni6D(MaskRCNN):
         - rotations (``FloatTensor[N, 3, 3]``), translations (``FloatTensor[N, 3]``, metres),
         - quaternions (``FloatTensor[N, 4]``): the rotations as ``(w, x, y, z)``, ``w >= 0``,
         - obj_coords (``FloatTensor[N, 3, M, M]``, only with ``return_obj_coords``): predicted
-          object coordinates on each box's ``M x M`` RoI grid.
+          object coordinates on each box's ``M x M`` RoI grid,
+        - rotations_rt (``FloatTensor[N, 3, 3]``), translations_rt (``FloatTensor[N, 3]``):
+          the RT head's own pose, whatever ``pose_source`` says,
+        - pose_fallback (``BoolTensor[N]``): True where ``pose_source`` had too few grid cells
+          with mask and depth and the pose is the RT head's,
+        - with ``return_pose_candidates``, every pose source's rotations, translations and
+          fallback flags, under ``uni6d_tv.models.pose_output_keys(source)``.
+
+    ``pose_source`` picks the pose (also settable later, ``model.pose_source = "abc+icp"``):
+    ``"rt"`` the RT head alone, the paper's, with no post-processing; ``"abc"`` a robust rigid
+    fit of the abc head's object coordinates to the input's camera points on the same RoI
+    grid; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by ICP against the depth inside the
+    predicted mask; ``"auto"`` per detection the candidate that agrees best with the depth.
+    Every source but ``"rt"`` needs the ``xy`` channels, and the ICP ones ``object_points``.
 
     The channel config is saved in the state dict; loading a checkpoint saved with another
     config is refused.
@@ -194,6 +207,13 @@ class Uni6D(MaskRCNN):
         loss_weights (dict[str, float], optional): initial loss weights, keys of
             :meth:`set_loss_weights`; each defaults to 1.
         return_obj_coords (bool): also run the abc head at inference.
+        pose_source (str, optional): where inference poses come from (see above): ``"rt"``,
+            ``"abc"``, ``"rt+icp"``, ``"abc+icp"`` or ``"auto"``. None (default) is
+            ``"rt+icp"`` (``uni6d_tv.models.DEFAULT_POSE_SOURCE``, chosen by measurement, see
+            BENCHMARKS.md) where the model has the ``xy`` channels and ``object_points``, else
+            ``"rt"``; ``pose_source="rt"`` is the paper's path, with no post-processing.
+        return_pose_candidates (bool): also return every pose source's candidate, so that one
+            pass scores them all.
         rt_head (nn.Module, optional): RT head shared layers, on ``[K, (C + G) * R * R]``: the
             box RoI-pooled features (``C = backbone.out_channels``, ``R`` the box pool's output
             size) and, with ``rt_input_geometry``, the ``G`` RoI-aligned geometry channels;
@@ -208,6 +228,9 @@ class Uni6D(MaskRCNN):
             the same grid as the features. RoI-Align of the input keeps each cell's original
             coordinates exactly, which the FPN features carry only once trained; the RT head
             learns the translation far sooner (see BENCHMARKS.md). False gives the paper's head.
+        rotation_representation (str): the default RT predictor's rotation output:
+            ``"quaternion"`` (the paper's) or ``"6d"`` (Zhou et al., CVPR 2019: two columns of
+            ``R``, Gram-Schmidt-orthonormalised, continuous over all rotations).
         abc_rois_per_image (int, optional): the abc head trains on at most this many random
             positive RoIs per image (default 32 of the box sampler's up to 128); None trains it
             on all of them, as the mask head. Its loss is an auxiliary one, and on every
@@ -231,11 +254,14 @@ class Uni6D(MaskRCNN):
         num_model_points: int = 500,
         loss_weights: Optional[Mapping] = None,
         return_obj_coords: bool = False,
+        pose_source: Optional[str] = None,
+        return_pose_candidates: bool = False,
         rt_head: Optional[nn.Module] = None,
         rt_predictor: Optional[nn.Module] = None,
         abc_head: Optional[nn.Module] = None,
         abc_predictor: Optional[nn.Module] = None,
         rt_input_geometry: bool = True,
+        rotation_representation: str = "quaternion",
         abc_rois_per_image: Optional[int] = 32,
         representation_size: int = 1024,
         mask_head_layers: Sequence[int] = (256, 256, 256, 256),
@@ -294,6 +320,7 @@ class Uni6D(MaskRCNN):
                 num_classes,
                 translation_mean=(0.0, 0.0, channels.depth_mean),
                 translation_scale=(channels.xy_std, channels.xy_std, channels.depth_std),
+                rotation_representation=rotation_representation,
             )
         points = None if object_points is None else _object_points_tensor(object_points, num_classes, num_model_points)
         self.roi_heads = Uni6DRoIHeads(
@@ -320,6 +347,9 @@ class Uni6D(MaskRCNN):
             return_obj_coords=return_obj_coords,
             rt_input_channels=geometry_channels,
             abc_rois_per_image=abc_rois_per_image,
+            pose_source=pose_source,
+            return_pose_candidates=return_pose_candidates,
+            point_channels=_point_channels(channels),
         )
         self._loss_weights = dict.fromkeys(LOSS_WEIGHT_GROUPS, 1.0)
         self.set_loss_weights(**dict(loss_weights or {}))
@@ -366,6 +396,24 @@ class Uni6D(MaskRCNN):
     @return_obj_coords.setter
     def return_obj_coords(self, value: bool) -> None:
         self.roi_heads.return_obj_coords = bool(value)
+
+    @property
+    def pose_source(self) -> str:
+        """Where inference poses come from, one of ``uni6d_tv.models.POSE_SOURCES`` (see the class docstring)."""
+        return self.roi_heads.pose_source
+
+    @pose_source.setter
+    def pose_source(self, value: Optional[str]) -> None:
+        self.roi_heads.pose_source = value
+
+    @property
+    def return_pose_candidates(self) -> bool:
+        """Whether inference also returns every pose source's candidate (``pose_output_keys``)."""
+        return self.roi_heads.return_pose_candidates
+
+    @return_pose_candidates.setter
+    def return_pose_candidates(self, value: bool) -> None:
+        self.roi_heads.return_pose_candidates = bool(value)
 
     # --- forward -----------------------------------------------------------------------------
     def check_inputs(self, images: Any, targets: Any = None) -> None:
@@ -455,6 +503,14 @@ def _check_degenerate_boxes(targets: List[Dict[str, Tensor]]) -> None:
                 "All bounding boxes should have positive height and width. "
                 f"Found invalid box {boxes[degenerate][0].tolist()} for target at index {index}.",
             )
+
+
+def _point_channels(channels: ChannelConfig) -> Optional[List[Tuple[int, float, float]]]:
+    """``(channel, mean, std)`` of the camera point's x, y and d in the network input, if it has them."""
+    if not channels.xy:
+        return None
+    names, mean, std = channels.names, channels.image_mean, channels.image_std
+    return [(names.index(n), mean[names.index(n)], std[names.index(n)]) for n in ("x", "y", "depth")]
 
 
 def _as_channel_config(channels: Union[ChannelConfig, str, None]) -> ChannelConfig:
