@@ -157,19 +157,24 @@ def test_training_losses_finite(batch):
     assert model.backbone.body.conv1.weight.grad[:, 3:].abs().sum() > 0  # the extra channels learn
 
 
-def test_few_steps_reduce_loss_rt():
-    frame, target = render_scene(SCENE_A)  # one fixed scene, with a symmetric (ADD-S) object
-    model = small_model(seed=1)
+def loss_rt_history(model, frame, target, steps):
+    """``loss_rt`` over ``steps`` Adam steps of ``model`` on one scene (all losses trained)."""
     model.train()
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
     history = []
-    for _ in range(10):
+    for _ in range(steps):
         losses = model([frame], [target])
         history.append(losses["loss_rt"].item())
         optimizer.zero_grad()
         sum(losses.values()).backward()
         optimizer.step()
     assert all(math.isfinite(x) for x in history)
+    return history
+
+
+def test_few_steps_reduce_loss_rt():
+    frame, target = render_scene(SCENE_A)  # one fixed scene, with a symmetric (ADD-S) object
+    history = loss_rt_history(small_model(seed=1), frame, target, steps=10)
     assert min(history[-3:]) < 0.35 * history[0], history
 
 

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from test_model import SCENE_A, SCENE_B, render_scene, small_model
+from test_model import SCENE_A, SCENE_B, loss_rt_history, render_scene, small_model
 from uni6d_tv.frame import FRAME_LAYOUT
 from uni6d_tv.geometry import quaternion_to_rotation_matrix, rotation_6d_to_matrix
 from uni6d_tv.metrics import rotation_error
@@ -146,16 +146,7 @@ def test_6d_representation_trains_and_predicts_rotations(frames):
     frame, target = render_scene(SCENE_A)
     model = small_model(seed=1, rotation_representation="6d")
     assert model.roi_heads.rt_predictor.quaternion.out_features == 6 * 3
-    model.train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
-    history = []
-    for _ in range(6):
-        losses = model([frame], [target])
-        history.append(losses["loss_rt"].item())
-        optimizer.zero_grad()
-        sum(losses.values()).backward()
-        optimizer.step()
-    assert all(math.isfinite(x) for x in history)
+    history = loss_rt_history(model, frame, target, steps=6)
     assert min(history[-2:]) < 0.8 * history[0], history
     model.eval()
     with torch.no_grad():
