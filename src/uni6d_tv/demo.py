@@ -912,7 +912,7 @@ def _write_reports(
 
 _EXAMPLES = """\
 examples:
-  uni6d demo                      # about 10 minutes on 2 CPU cores
+  uni6d demo                      # longer: 33 minutes measured with 1 thread beside other jobs
   uni6d demo --quick              # about 6.5 minutes, a smaller run
   uni6d demo --out runs/demo --seed 1 --overwrite
 
