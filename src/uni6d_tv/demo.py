@@ -605,6 +605,7 @@ def _evaluate(
     from torch.utils.data import DataLoader
 
     from .engine.data import collate_fn
+    from .engine.device import synchronize
     from .engine.evaluate import DatasetClasses, PoseSourceComparison, pose_evaluator, time_pose_sources
     from .engine.overlay import intrinsics_from_frame
     from .metrics import BopScorer, CocoEvaluator, bop_results_from_prediction, load_bop_images
@@ -628,6 +629,7 @@ def _evaluate(
     for frames, targets in loader:
         started = time.perf_counter()
         outputs = model([frame.to(device) for frame in frames])
+        synchronize(torch.device(device))
         elapsed = (time.perf_counter() - started) / len(frames)
         outputs = [{k: v.cpu() for k, v in out.items()} for out in outputs]
         targets = [_plain_target(t) for t in targets]

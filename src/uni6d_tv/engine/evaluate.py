@@ -227,8 +227,7 @@ def time_pose_sources(
                     started = time.perf_counter()
                     for frames in batches:
                         model(list(frames))
-                    if frames and frames[0].device.type == "cuda":
-                        torch.cuda.synchronize(frames[0].device)
+                    synchronize(batches[0][0].device)
                     if round_index:
                         times[source].append(1000 * (time.perf_counter() - started) / images)
     finally:
