@@ -425,13 +425,8 @@ class Uni6DRoIHeads(RoIHeads):
             tuple[list[dict[str, Tensor]], dict[str, Tensor]]: detections (empty in training)
             and losses (empty at inference).
         """
-        if targets is not None:
-            for t in targets:
-                if t["boxes"].dtype not in (torch.float, torch.double, torch.half):
-                    raise TypeError(f"target boxes must of float type, instead got {t['boxes'].dtype}")
-                if t["labels"].dtype != torch.int64:
-                    raise TypeError(f"target labels must of int64 type, instead got {t['labels'].dtype}")
-
+        # the targets' types and values are checked by check_targets, which torchvision's
+        # select_training_samples calls; at inference targets are not read
         if self.training:
             if self.object_points is None:
                 raise ValueError(
