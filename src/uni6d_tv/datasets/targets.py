@@ -34,7 +34,7 @@ import torch
 from torchvision import tv_tensors
 
 from ..frame import encode_rgbd
-from ..transforms.compose import check_instance_counts
+from ..transforms.compose import apply_transforms, check_instance_counts
 from ..tv_tensors import ObjectCoordinates, RGBDFrame
 
 __all__ = ["build_sample", "build_target", "check_depth_units", "masks_to_boxes_xyxy"]
@@ -159,7 +159,8 @@ def build_sample(
     Fills the depth holes (``depth_fill``), encodes the frame with ``encode_rgbd``, assembles
     the target with :func:`build_target` and applies the joint ``transforms``; a target they
     return with per-instance fields out of step (e.g. after a plain ``v2.SanitizeBoundingBoxes``)
-    raises at once.
+    raises at once, and so do v1 transforms (``torchvision.transforms``, the detection
+    references' presets without ``--use-v2``), which cannot handle an RGBDFrame.
 
     Args:
         rgb (ndarray): ``[H, W, 3]`` uint8 colour image.
@@ -177,7 +178,7 @@ def build_sample(
     frame = encode_rgbd(rgb, depth, K)
     target = build_target(**target_fields)
     if transforms is not None:
-        frame, target = transforms(frame, target)
+        frame, target = apply_transforms(transforms, frame, target)
         if isinstance(target, Mapping):  # a transform that lost step fails here, not in the model
             check_instance_counts(target)
     return frame, target

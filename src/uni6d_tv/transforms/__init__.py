@@ -12,6 +12,7 @@ from . import kernels
 from .compose import (
     SUPPORTED_TRANSFORMS,
     Uni6DCompose,
+    apply_transforms,
     check_instance_counts,
     check_sample,
     check_transform_supported,
@@ -32,6 +33,7 @@ __all__ = [
     "kernels",
     "SUPPORTED_TRANSFORMS",
     "Uni6DCompose",
+    "apply_transforms",
     "check_sample",
     "check_instance_counts",
     "check_transform_supported",

@@ -10,8 +10,9 @@ sample's types before it is transformed.
 
 from __future__ import annotations
 
+import traceback
 from collections.abc import Mapping
-from typing import Any, Optional, Sequence, Set, Type
+from typing import Any, Callable, Optional, Sequence, Set, Tuple, Type
 
 from torch import Tensor
 from torch import nn
@@ -34,6 +35,7 @@ __all__ = [
     "check_transform_supported",
     "check_sample",
     "check_instance_counts",
+    "apply_transforms",
     "Uni6DCompose",
 ]
 
@@ -205,6 +207,73 @@ def check_instance_counts(target: Mapping) -> None:
             "v2.SanitizeBoundingBoxes filters only boxes, masks and labels: give it "
             "labels_getter=uni6d_tv.transforms.instance_fields, or use uni6d_tv.transforms.SanitizeInstances"
         )
+
+
+# torchvision's v1 image functionals: a v1 transform (torchvision.transforms, or the detection
+# references' transforms.py) reaches one of these, which know PIL images and plain tensors only
+_V1_FUNCTIONAL_MODULES = (
+    "torchvision.transforms.functional",
+    "torchvision.transforms._functional_tensor",
+    "torchvision.transforms._functional_pil",
+)
+
+_V1_ADVICE = (
+    "v1 transforms (torchvision.transforms, and the ops of torchvision's detection references' transforms.py, "
+    "which their presets use without --use-v2 and their 'lsj' policy uses even with it) take PIL images or "
+    "plain tensors: they cannot read an RGBDFrame, and they move neither its geometry channels correctly nor "
+    "target['obj_coords']. Use torchvision.transforms.v2 transforms (the references' presets with --use-v2 and "
+    "the 'hflip' or 'multiscale' policy) or uni6d_tv.transforms.Uni6DPresetTrain / Uni6DPresetEval"
+)
+
+
+def _v1_call_site(error: BaseException) -> Optional[str]:
+    """``"Caller -> module.functional"`` where ``error`` was raised inside a v1 functional, else None."""
+    caller = None
+    for frame, _ in traceback.walk_tb(error.__traceback__):
+        module = frame.f_globals.get("__name__", "")
+        if module in _V1_FUNCTIONAL_MODULES:
+            return f"{caller or 'a transform'} -> {module}.{frame.f_code.co_name}"
+        owner = frame.f_locals.get("self")
+        if owner is not None:
+            caller = type(owner).__name__
+    return None
+
+
+def apply_transforms(transforms: Callable, frame: RGBDFrame, target: Mapping) -> Tuple[Any, Any]:
+    """``transforms(frame, target)``, failing clearly where v1 transforms met the frame.
+
+    A v1 transform either raises deep inside torchvision (``pic should be PIL Image``) or
+    returns the frame as a plain tensor with ``obj_coords`` left where it was. Both become a
+    ``TypeError`` that names the v1 step and what to use instead; any other error propagates.
+
+    Args:
+        transforms (callable): ``(frame, target) -> (frame, target)``.
+        frame (RGBDFrame): ``[8, H, W]``.
+        target (dict): its detection target.
+
+    Returns:
+        tuple: what ``transforms`` returned.
+    """
+    try:
+        out_frame, out_target = transforms(frame, target)
+    except Exception as error:
+        call_site = _v1_call_site(error)
+        if call_site is None:
+            raise
+        raise TypeError(f"the transforms failed on an RGBDFrame in {call_site} ({error}): {_V1_ADVICE}") from error
+    # v2 keeps both tv_tensors or (ToPureTensor) unwraps both; a plain frame beside a still
+    # wrapped obj_coords means the frame went through code that does not dispatch on tv_tensors
+    if (
+        isinstance(frame, RGBDFrame)
+        and not isinstance(out_frame, RGBDFrame)
+        and isinstance(out_target, Mapping)
+        and isinstance(out_target.get("obj_coords"), ObjectCoordinates)
+    ):
+        raise TypeError(
+            f"the transforms returned the frame as a {type(out_frame).__name__} but left target['obj_coords'] an "
+            f"ObjectCoordinates, so the frame's pixels may have moved without the object coordinates: {_V1_ADVICE}"
+        )
+    return out_frame, out_target
 
 
 class Uni6DCompose(v2.Compose):
