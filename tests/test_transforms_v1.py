@@ -44,8 +44,8 @@ class JointCompose:
         return image, target
 
 
-def test_a_v1_preset_fails_naming_the_v1_step_and_the_v2_alternatives(scene):
-    preset = JointCompose([JointHorizontalFlip(p=1.0), PILToTensor()])
+def test_a_v1_op_fails_naming_the_v1_step_and_the_v2_alternatives(scene):
+    preset = JointCompose([PILToTensor()])
     with pytest.raises(TypeError) as caught:
         T.apply_transforms(preset, scene.frame, dict(scene.target))
     message = str(caught.value)
@@ -55,12 +55,15 @@ def test_a_v1_preset_fails_naming_the_v1_step_and_the_v2_alternatives(scene):
     assert isinstance(caught.value.__cause__, TypeError)
 
 
-def test_a_v1_flip_that_returns_quietly_is_caught_by_the_obj_coords_it_left_behind(scene):
-    with pytest.raises(TypeError, match=r"frame as a Tensor but left target\['obj_coords'\].*torchvision.transforms.v2"):
-        T.apply_transforms(JointCompose([JointHorizontalFlip(p=1.0)]), scene.frame, dict(scene.target))
-    # p=0 moves nothing: the frame stays an RGBDFrame and passes
-    frame, _ = T.apply_transforms(JointCompose([JointHorizontalFlip(p=0.0)]), scene.frame, dict(scene.target))
-    assert isinstance(frame, RGBDFrame)
+def test_a_v1_class_is_refused_before_it_moves_the_frame_without_obj_coords(scene):
+    # this flip would return quietly, the frame flipped and obj_coords not: refused by its v1 base class
+    target = dict(scene.target)
+    preset = JointCompose([JointCompose([JointHorizontalFlip(p=1.0)]), PILToTensor()])
+    with pytest.raises(TypeError, match=r"^JointHorizontalFlip \(a torchvision.transforms.RandomHorizontalFlip\) is a v1"):
+        T.apply_transforms(preset, scene.frame, target)
+    assert target["boxes"] is scene.target["boxes"] and torch.equal(target["boxes"], scene.target["boxes"])
+    with pytest.raises(TypeError, match=r"^Compose is a v1 transform.*torchvision.transforms.v2"):
+        T.apply_transforms(T_v1.Compose([T_v1.ColorJitter(0.2)]), scene.frame, target)
 
 
 def test_v2_transforms_pass_including_to_pure_tensor(scene):

@@ -239,41 +239,54 @@ def _v1_call_site(error: BaseException) -> Optional[str]:
     return None
 
 
-def apply_transforms(transforms: Callable, frame: RGBDFrame, target: Mapping) -> Tuple[Any, Any]:
-    """``transforms(frame, target)``, failing clearly where v1 transforms met the frame.
+def _v1_transform(transforms: Any) -> Optional[str]:
+    """The first member of ``transforms`` (followed through ``.transforms``) that is a v1 class."""
+    pending, seen = [transforms], set()
+    while pending:
+        member = pending.pop(0)
+        if id(member) in seen:
+            continue
+        seen.add(id(member))
+        for cls in type(member).__mro__:
+            if cls.__module__ == "torchvision.transforms.transforms":
+                named = type(member).__name__
+                return named if cls is type(member) else f"{named} (a torchvision.transforms.{cls.__name__})"
+        members = getattr(member, "transforms", None)
+        if isinstance(members, (list, tuple)):
+            pending.extend(members)
+        elif members is not None:
+            pending.append(members)
+    return None
 
-    A v1 transform either raises deep inside torchvision (``pic should be PIL Image``) or
-    returns the frame as a plain tensor with ``obj_coords`` left where it was. Both become a
-    ``TypeError`` that names the v1 step and what to use instead; any other error propagates.
+
+def apply_transforms(transforms: Callable, frame: RGBDFrame, target: Mapping) -> Tuple[Any, Any]:
+    """``transforms(frame, target)``, refusing v1 transforms with an error that says what to use.
+
+    A v1 transform either raises deep inside torchvision (``pic should be PIL Image``) or, as
+    a v1 flip does, moves the frame as a plain tensor and leaves ``obj_coords`` where it was.
+    Members that are v1 ``torchvision.transforms`` classes (or subclass one) are refused
+    before anything runs, and an error raised inside a v1 functional is re-raised naming the
+    step; both are ``TypeError``. Any other error propagates unchanged.
 
     Args:
-        transforms (callable): ``(frame, target) -> (frame, target)``.
+        transforms (callable): ``(frame, target) -> (frame, target)``; containers are followed
+            through their ``transforms`` attribute.
         frame (RGBDFrame): ``[8, H, W]``.
         target (dict): its detection target.
 
     Returns:
         tuple: what ``transforms`` returned.
     """
+    v1_member = _v1_transform(transforms)
+    if v1_member is not None:
+        raise TypeError(f"{v1_member} is a v1 transform: {_V1_ADVICE}")
     try:
-        out_frame, out_target = transforms(frame, target)
+        return transforms(frame, target)
     except Exception as error:
         call_site = _v1_call_site(error)
         if call_site is None:
             raise
         raise TypeError(f"the transforms failed on an RGBDFrame in {call_site} ({error}): {_V1_ADVICE}") from error
-    # v2 keeps both tv_tensors or (ToPureTensor) unwraps both; a plain frame beside a still
-    # wrapped obj_coords means the frame went through code that does not dispatch on tv_tensors
-    if (
-        isinstance(frame, RGBDFrame)
-        and not isinstance(out_frame, RGBDFrame)
-        and isinstance(out_target, Mapping)
-        and isinstance(out_target.get("obj_coords"), ObjectCoordinates)
-    ):
-        raise TypeError(
-            f"the transforms returned the frame as a {type(out_frame).__name__} but left target['obj_coords'] an "
-            f"ObjectCoordinates, so the frame's pixels may have moved without the object coordinates: {_V1_ADVICE}"
-        )
-    return out_frame, out_target
 
 
 class Uni6DCompose(v2.Compose):
