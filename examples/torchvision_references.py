@@ -41,6 +41,7 @@ from torchvision.models._api import register_model
 
 import uni6d_tv  # registers the uni6d_* builders with torchvision.models
 from uni6d_tv.datasets import BOPDataset
+from uni6d_tv.engine.data import spread_frames
 from uni6d_tv.transforms import Uni6DPresetEval, Uni6DPresetTrain
 
 REFERENCES_ENV = "TORCHVISION_REFERENCES"
@@ -104,7 +105,8 @@ def build_model(arch, dataset, **kwargs):
     from scratch; ``cached`` or ``ResNet18_Weights.IMAGENET1K_V1`` reads torchvision's file from
     the torch hub cache, never downloading), ``num_classes``, ``trainable_backbone_layers``
     and, for its ``multiscale`` / ``lsj`` policies, ``_skip_resize``. Added here: the objects'
-    model points (for ``loss_rt``), their symmetries (ADD-S), and the image size as the
+    model points (for ``loss_rt``), their symmetries (ADD-S), the channel normalisation
+    measured on 16 of its frames (as ``uni6d train`` measures it), and the image size as the
     model's resize target, so that frames keep their size.
 
     Args:
@@ -116,12 +118,14 @@ def build_model(arch, dataset, **kwargs):
         Uni6D: the model.
     """
     height, width = dataset.get_height_and_width(0)
+    # the input normalisation (and the RT head's translation scale) from the data's own depths
+    channels = uni6d_tv.ChannelConfig.from_frames(spread_frames(dataset, 16), "all", reference_size=(width, height))
     return torchvision.models.get_model(
         arch,
         object_points=dataset.object_points(),
         symmetric_classes=dataset.symmetric_labels,
-        channels=uni6d_tv.ChannelConfig(reference_size=(width, height)),
-        min_size=height,
+        channels=channels,
+        min_size=min(height, width),
         max_size=max(height, width),
         **kwargs,
     )
@@ -154,7 +158,11 @@ def main(argv=None):
     if known.references is None:
         sys.exit(f"error: pass --references (or set ${REFERENCES_ENV}) to torchvision's references/detection folder")
     references = import_references(known.references)
-    args = get_args_parser(references).parse_args(argv)
+    parser = get_args_parser(references)
+    args = parser.parse_args(argv)
+    models = [f"bop_{arch}" for arch in ARCHS]
+    if args.model not in models:
+        parser.error(f"--model must be one of {models} (Uni6D built with the BOP dataset's objects), got {args.model!r}")
 
     register_builders(BOPDataset(args.data_path, args.train_split))
     references.get_dataset = functools.partial(get_dataset, references=references)

@@ -108,6 +108,10 @@ def test_build_model_passes_the_datasets_objects_and_trains_a_step(bop_root):
         assert distances.amin(1).max() < 1e-6
     assert model.roi_heads.symmetric.nonzero()[:, 0].tolist() == sorted(train.symmetric_labels)
     assert tuple(model.transform.min_size) == (HEIGHT,) and model.transform.max_size == WIDTH
+    # normalised with the frames' own depths, not ChannelConfig's 1 m default
+    frame = train[0][0]
+    depth = frame[3][frame[3] > 0]
+    assert model.channels.depth_mean != 1.0 and depth.min() < model.channels.depth_mean < depth.max()
 
     images, targets = zip(*(train[i] for i in range(2)))  # the references' collate_fn
     model.train()
