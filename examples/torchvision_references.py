@@ -162,7 +162,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     models = [f"bop_{arch}" for arch in ARCHS]
     if args.model not in models:
-        parser.error(f"--model must be one of {models} (Uni6D built with the BOP dataset's objects), got {args.model!r}")
+        parser.error(f"--model must be one of {models} (Uni6D for the BOP dataset's objects), got {args.model!r}")
 
     register_builders(BOPDataset(args.data_path, args.train_split))
     references.get_dataset = functools.partial(get_dataset, references=references)

@@ -59,7 +59,8 @@ def test_a_v1_class_is_refused_before_it_moves_the_frame_without_obj_coords(scen
     # this flip would return quietly, the frame flipped and obj_coords not: refused by its v1 base class
     target = dict(scene.target)
     preset = JointCompose([JointCompose([JointHorizontalFlip(p=1.0)]), PILToTensor()])
-    with pytest.raises(TypeError, match=r"^JointHorizontalFlip \(a torchvision.transforms.RandomHorizontalFlip\) is a v1"):
+    refused = r"^JointHorizontalFlip \(a torchvision.transforms.RandomHorizontalFlip\) is a v1"
+    with pytest.raises(TypeError, match=refused):
         T.apply_transforms(preset, scene.frame, target)
     assert target["boxes"] is scene.target["boxes"] and torch.equal(target["boxes"], scene.target["boxes"])
     with pytest.raises(TypeError, match=r"^Compose is a v1 transform.*torchvision.transforms.v2"):
