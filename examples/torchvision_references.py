@@ -168,7 +168,7 @@ def main(argv=None):
     references.get_dataset = functools.partial(get_dataset, references=references)
     if not args.use_v2:
         print("the references' v1 presets take PIL images: using uni6d_tv.transforms.Uni6DPresetTrain / "
-              "Uni6DPresetEval (pass --use-v2 for the references' own presets)")  # fmt: skip
+              "Uni6DPresetEval, not --data-augmentation (pass --use-v2 for the references' own presets)")  # fmt: skip
     references.main(args)
 
 
