@@ -10,8 +10,9 @@ sample's types before it is transformed.
 
 from __future__ import annotations
 
+import traceback
 from collections.abc import Mapping
-from typing import Any, Optional, Sequence, Set, Type
+from typing import Any, Callable, Optional, Sequence, Set, Tuple, Type
 
 from torch import Tensor
 from torch import nn
@@ -34,6 +35,7 @@ __all__ = [
     "check_transform_supported",
     "check_sample",
     "check_instance_counts",
+    "apply_transforms",
     "Uni6DCompose",
 ]
 
@@ -205,6 +207,86 @@ def check_instance_counts(target: Mapping) -> None:
             "v2.SanitizeBoundingBoxes filters only boxes, masks and labels: give it "
             "labels_getter=uni6d_tv.transforms.instance_fields, or use uni6d_tv.transforms.SanitizeInstances"
         )
+
+
+# torchvision's v1 image functionals: a v1 transform (torchvision.transforms, or the detection
+# references' transforms.py) reaches one of these, which know PIL images and plain tensors only
+_V1_FUNCTIONAL_MODULES = (
+    "torchvision.transforms.functional",
+    "torchvision.transforms._functional_tensor",
+    "torchvision.transforms._functional_pil",
+)
+
+_V1_ADVICE = (
+    "v1 transforms (torchvision.transforms, and the ops of torchvision's detection references' transforms.py, "
+    "which their presets use without --use-v2 and their 'lsj' policy uses even with it) take PIL images or "
+    "plain tensors: they cannot read an RGBDFrame, and they move neither its geometry channels correctly nor "
+    "target['obj_coords']. Use torchvision.transforms.v2 transforms (the references' presets with --use-v2 and "
+    "the 'hflip' or 'multiscale' policy) or uni6d_tv.transforms.Uni6DPresetTrain / Uni6DPresetEval"
+)
+
+
+def _v1_call_site(error: BaseException) -> Optional[str]:
+    """``"Caller -> module.functional"`` where ``error`` was raised inside a v1 functional, else None."""
+    caller = None
+    for frame, _ in traceback.walk_tb(error.__traceback__):
+        module = frame.f_globals.get("__name__", "")
+        if module in _V1_FUNCTIONAL_MODULES:
+            return f"{caller or 'a transform'} -> {module}.{frame.f_code.co_name}"
+        owner = frame.f_locals.get("self")
+        if owner is not None:
+            caller = type(owner).__name__
+    return None
+
+
+def _v1_transform(transforms: Any) -> Optional[str]:
+    """The first member of ``transforms`` (followed through ``.transforms``) that is a v1 class."""
+    pending, seen = [transforms], set()
+    while pending:
+        member = pending.pop(0)
+        if id(member) in seen:
+            continue
+        seen.add(id(member))
+        for cls in type(member).__mro__:
+            if cls.__module__ == "torchvision.transforms.transforms":
+                named = type(member).__name__
+                return named if cls is type(member) else f"{named} (a torchvision.transforms.{cls.__name__})"
+        members = getattr(member, "transforms", None)
+        if isinstance(members, (list, tuple)):
+            pending.extend(members)
+        elif members is not None:
+            pending.append(members)
+    return None
+
+
+def apply_transforms(transforms: Callable, frame: RGBDFrame, target: Mapping) -> Tuple[Any, Any]:
+    """``transforms(frame, target)``, refusing v1 transforms with an error that says what to use.
+
+    A v1 transform either raises deep inside torchvision (``pic should be PIL Image``) or, as
+    a v1 flip does, moves the frame as a plain tensor and leaves ``obj_coords`` where it was.
+    Members that are v1 ``torchvision.transforms`` classes (or subclass one) are refused
+    before anything runs, and an error raised inside a v1 functional is re-raised naming the
+    step; both are ``TypeError``. Any other error propagates unchanged.
+
+    Args:
+        transforms (callable): ``(frame, target) -> (frame, target)``; containers are followed
+            through their ``transforms`` attribute.
+        frame (RGBDFrame): ``[8, H, W]``.
+        target (dict): its detection target.
+
+    Returns:
+        tuple: what ``transforms`` returned.
+    """
+    v1_member = _v1_transform(transforms)
+    if v1_member is not None:
+        raise TypeError(f"{v1_member} is a v1 transform: {_V1_ADVICE}")
+    try:
+        return transforms(frame, target)
+    except Exception as error:
+        call_site = _v1_call_site(error)
+        if call_site is None:
+            raise
+        raise TypeError(f"the transforms failed on an RGBDFrame in {call_site} ({error}): {_V1_ADVICE}") from error
 
 
 class Uni6DCompose(v2.Compose):
