@@ -14,7 +14,8 @@ import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
 from uni6d_tv import demo
-from uni6d_tv.demo import DemoSettings, MeanPoseBaseline, chordal_mean_rotation, run_demo, settings_from_args
+from uni6d_tv.cli.demo import settings_from_args
+from uni6d_tv.demo import DemoSettings, MeanPoseBaseline, chordal_mean_rotation, run_demo
 from uni6d_tv.engine import load_model
 from uni6d_tv.geometry import project, quaternion_to_rotation_matrix
 

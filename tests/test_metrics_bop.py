@@ -317,7 +317,7 @@ def test_models_eval_and_the_test_targets_are_used_when_the_dataset_has_them(syn
     import shutil
 
     from uni6d_tv.datasets import BOPDataset
-    from uni6d_tv.engine.eval_command import _evaluation_models
+    from uni6d_tv.cli.eval import _evaluation_models
     from uni6d_tv.metrics import open_bop_split
 
     root = tmp_path / "with_eval"

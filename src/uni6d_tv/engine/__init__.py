@@ -20,7 +20,7 @@ Example::
     print(evaluate(model, BOPDataset("data/synth", "test")).report)
 
 Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
-command modules kept here import without torch.
+command modules (:mod:`uni6d_tv.cli`) import their parts without loading torch first.
 """
 
 from typing import TYPE_CHECKING

@@ -6,7 +6,7 @@ import argparse
 import json
 import time
 
-from .cli_common import add_command_parser, output_folder, positive_int
+from .common import add_command_parser, output_folder, positive_int
 
 __all__ = ["add_parser", "run"]
 

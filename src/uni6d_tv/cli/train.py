@@ -7,7 +7,7 @@ import os
 from dataclasses import fields
 from typing import Any, Dict
 
-from .cli_common import add_command_parser, add_dataset_arguments, json_object, labels_of, open_dataset, output_folder
+from .common import add_command_parser, add_dataset_arguments, json_object, labels_of, open_dataset, output_folder
 
 __all__ = ["add_parser", "run", "resume_hint"]
 
@@ -43,7 +43,7 @@ _MODEL_OPTIONS = (
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``train`` command to ``uni6d``'s sub-parsers."""
-    from .config import TrainConfig
+    from ..engine.config import TrainConfig
 
     defaults = TrainConfig()
     parser = add_command_parser(
@@ -116,7 +116,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
-    from .config import TrainConfig
+    from ..engine.config import TrainConfig
 
     values = dict(base)
     for name in (*_CONFIG_OPTIONS, *_CONFIG_LIST_OPTIONS):
@@ -132,8 +132,8 @@ def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
 
 def _model_spec(args: argparse.Namespace, dataset):
     from ..frame import ChannelConfig
-    from .checkpoint import ModelSpec
-    from .data import spread_frames
+    from ..engine.checkpoint import ModelSpec
+    from ..engine.data import spread_frames
 
     height, width = dataset.get_height_and_width(0)
     channel_kwargs = {"reference_size": (width, height)}
@@ -181,10 +181,10 @@ def run(args: argparse.Namespace) -> int:
     """Train (or resume) as the parsed arguments say."""
     import torch
 
-    from .checkpoint import ModelSpec, load_checkpoint
-    from .config import TrainConfig
-    from .evaluate import fit_evaluator
-    from .train import CHECKPOINT_NAME, LOG_NAME, fit
+    from ..engine.checkpoint import ModelSpec, load_checkpoint
+    from ..engine.config import TrainConfig
+    from ..engine.evaluate import fit_evaluator
+    from ..engine.train import CHECKPOINT_NAME, LOG_NAME, fit
 
     out = output_folder(args.out, what="training output folder (--out)")
     checkpoint_path = out / CHECKPOINT_NAME
@@ -269,7 +269,7 @@ def resume_hint(args: argparse.Namespace, argv) -> str:
     import shlex
     from pathlib import Path
 
-    from .train import CHECKPOINT_NAME
+    from ..engine.train import CHECKPOINT_NAME
 
     checkpoint = Path(args.out).expanduser() / CHECKPOINT_NAME
     if not checkpoint.is_file():

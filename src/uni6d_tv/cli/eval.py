@@ -10,7 +10,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from .cli_common import (
+from .common import (
     add_command_parser,
     add_dataset_arguments,
     choose_split,
@@ -95,8 +95,8 @@ def run(args: argparse.Namespace) -> int:
     import torch.utils.data
 
     from ..metrics import COCO_STAT_NAMES, bop_results_filename, write_bop_coco_results, write_bop_results
-    from .checkpoint import load_model
-    from .evaluate import DatasetClasses, evaluate, pose_source_table
+    from ..engine.checkpoint import load_model
+    from ..engine.evaluate import DatasetClasses, evaluate, pose_source_table
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
     metric_sets = _metric_sets(args.metrics, args.dataset_format)

@@ -1,6 +1,7 @@
 """The ``uni6d`` command line: ``uni6d <command> ...``.
 
-Each command lives in its own module, which provides ``add_parser(subparsers)``: it adds its
+Each command lives in its own module of this package (``uni6d_tv.cli.<command>``; what they
+share is in :mod:`uni6d_tv.cli.common`), which provides ``add_parser(subparsers)``: it adds its
 sub-parser, declares its options and sets ``func`` (called with the parsed arguments, returning
 an exit status or None) with ``parser.set_defaults(func=...)``. A command registers by being
 listed in ``COMMAND_MODULES``; modules import their heavy dependencies inside ``func`` so that
@@ -26,13 +27,13 @@ from typing import Optional, Sequence
 __all__ = ["COMMAND_MODULES", "build_parser", "main"]
 
 COMMAND_MODULES = (
-    "uni6d_tv.synth.command",
-    "uni6d_tv.engine.train_command",
-    "uni6d_tv.engine.eval_command",
-    "uni6d_tv.engine.score_command",
-    "uni6d_tv.engine.predict_command",
-    "uni6d_tv.engine.export_command",
-    "uni6d_tv.demo",
+    "uni6d_tv.cli.synth",
+    "uni6d_tv.cli.train",
+    "uni6d_tv.cli.eval",
+    "uni6d_tv.cli.score",
+    "uni6d_tv.cli.predict",
+    "uni6d_tv.cli.export",
+    "uni6d_tv.cli.demo",
 )
 
 
@@ -88,7 +89,3 @@ def _hint(args: argparse.Namespace, argv: Sequence[str]) -> str:
     hint = getattr(args, "resume_hint", None)
     sentence = hint(args, argv) if hint is not None else None
     return f"; {sentence}" if sentence else ""
-
-
-if __name__ == "__main__":
-    sys.exit(main())

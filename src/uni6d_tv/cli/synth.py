@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import re
 
-from ..engine.cli_common import add_command_parser, positive_int
+from .common import add_command_parser, positive_int
 
 __all__ = ["add_parser", "parse_size", "run"]
 
@@ -72,10 +72,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Generate the dataset the parsed ``args`` describe."""
-    from .generate import generate_dataset
-    from .objects import default_objects, load_models_dir
-    from .scene import SceneConfig
-    from .shading import DepthNoise
+    from ..synth.generate import generate_dataset
+    from ..synth.objects import default_objects, load_models_dir
+    from ..synth.scene import SceneConfig
+    from ..synth.shading import DepthNoise
 
     if args.models is not None:
         objects = load_models_dir(

@@ -222,7 +222,7 @@ def labels_of(dataset) -> Dict[str, Any]:
 
 def output_folder(path: str, *, what: str = "output folder") -> Path:
     """Check (creating nothing) that ``path`` can be written; a user-facing ValueError if not."""
-    from .checkpoint import check_writable_dir
+    from ..engine.checkpoint import check_writable_dir
 
     try:
         return check_writable_dir(path, what=what)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .cli_common import DATASET_FORMATS, add_command_parser, add_pose_source_argument, finite_float, output_folder, resolve_device
+from .common import DATASET_FORMATS, add_command_parser, add_pose_source_argument, finite_float, output_folder, resolve_device
 
 __all__ = ["add_parser", "run"]
 
@@ -63,8 +63,8 @@ def _inputs(args: argparse.Namespace):
     """``(name, frame, K or None)`` triples, checked before anything runs."""
     from pathlib import Path
 
-    from .cli_common import choose_split, open_dataset
-    from .predict import parse_intrinsics, read_rgbd
+    from .common import choose_split, open_dataset
+    from ..engine.predict import parse_intrinsics, read_rgbd
 
     if (args.rgb is None) == (args.data is None):
         raise ValueError("give either --rgb/--depth/--K images or --data, not both and not neither")
@@ -116,9 +116,9 @@ def run(args: argparse.Namespace) -> int:
     """Predict as the parsed arguments say."""
     from tqdm.auto import tqdm
 
-    from .checkpoint import load_model
-    from .overlay import draw_frame_poses, save_png
-    from .predict import detection_records, predict, write_predictions
+    from ..engine.checkpoint import load_model
+    from ..engine.overlay import draw_frame_poses, save_png
+    from ..engine.predict import detection_records, predict, write_predictions
 
     out = output_folder(args.out, what="prediction output folder (--out)")
     if args.max_images is not None and args.max_images < 1:

@@ -6,7 +6,7 @@ import argparse
 import warnings
 from pathlib import Path
 
-from .cli_common import add_command_parser, add_dataset_arguments, output_folder, positive_int
+from .common import add_command_parser, add_dataset_arguments, output_folder, positive_int
 
 __all__ = ["add_parser", "run"]
 
@@ -66,8 +66,8 @@ def _synthetic_frame(height: int, width: int, seed: int):
 def run(args: argparse.Namespace) -> int:
     """Export as the parsed arguments say; print the largest difference to eager."""
     from ..export import compare_onnx, export_onnx
-    from .checkpoint import load_model
-    from .cli_common import open_dataset
+    from ..engine.checkpoint import load_model
+    from .common import open_dataset
 
     try:
         import onnx  # noqa: F401 - torch.onnx.export needs it
