@@ -21,7 +21,8 @@ import argparse
 
 import torch
 
-from uni6d_tv.engine import draw_frame_poses, load_model, parse_intrinsics, predict, read_rgbd, save_png
+from uni6d_tv.engine import load_model, parse_intrinsics, predict, read_rgbd
+from uni6d_tv.overlay import draw_frame_poses, save_png
 
 
 def main(argv=None):

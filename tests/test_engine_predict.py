@@ -15,7 +15,7 @@ from torch import nn
 from uni6d_tv import encode_rgbd
 from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, load_model, save_checkpoint
 from uni6d_tv.engine.evaluate import DatasetClasses, evaluate
-from uni6d_tv.engine.overlay import (
+from uni6d_tv.overlay import (
     BOX_EDGES,
     box_corners,
     class_colour,

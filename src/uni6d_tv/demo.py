@@ -602,7 +602,7 @@ def _evaluate(
     from .engine.data import collate_fn
     from .engine.device import synchronize
     from .engine.evaluate import DatasetClasses, PoseSourceComparison, pose_evaluator, time_pose_sources
-    from .engine.overlay import intrinsics_from_frame
+    from .overlay import intrinsics_from_frame
     from .metrics import BopScorer, CocoEvaluator, bop_results_from_prediction, load_bop_images
 
     classes = DatasetClasses.of(test_set)
@@ -717,7 +717,7 @@ def _write_overlays(
     """
     import torch
 
-    from .engine.overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png, side_by_side, titled_panel
+    from .overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png, side_by_side, titled_panel
 
     folder.mkdir(parents=True, exist_ok=True)
     model_title = "Uni6D" if pose_source is None else f"Uni6D ({pose_source})"

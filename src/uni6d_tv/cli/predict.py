@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from ..engine.checkpoint import load_model
-    from ..engine.overlay import draw_frame_poses, save_png
+    from ..overlay import draw_frame_poses, save_png
     from ..engine.predict import detection_records, predict, write_predictions
 
     out = output_folder(args.out, what="prediction output folder (--out)")

@@ -1,11 +1,11 @@
-"""Training, evaluation, prediction and overlays for torchvision-style detection models.
+"""Training, evaluation and prediction for torchvision-style detection models.
 
 ``fit(model, train_dataset, config, out_dir=...)`` trains any model that follows torchvision's
 detection API (``model(images, targets) -> loss dict`` in train mode) with the Uni6D recipe,
 on one process or under ``torchrun``; checkpoints hold the model's builder spec so
 :func:`load_model` rebuilds it from the file alone. :func:`evaluate` scores a pose model on a
-dataset with :mod:`uni6d_tv.metrics`; :func:`predict`, :func:`draw_poses` and
-:func:`write_predictions` serve ``uni6d predict``.
+dataset with :mod:`uni6d_tv.metrics`; :func:`predict` and
+:func:`write_predictions` serve ``uni6d predict`` (its pictures are :mod:`uni6d_tv.overlay`'s).
 
 Example::
 
@@ -40,7 +40,6 @@ if TYPE_CHECKING:
     from .config import TrainConfig
     from .data import GroupedBatchSampler, SeededDataset, collate_fn
     from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
-    from .overlay import box_corners, draw_frame_poses, draw_poses, intrinsics_from_frame, save_png
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
     from .schedule import build_lr_scheduler, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
@@ -73,11 +72,6 @@ __all__ = [
     "parse_intrinsics",
     "detection_records",
     "write_predictions",
-    "draw_poses",
-    "draw_frame_poses",
-    "box_corners",
-    "intrinsics_from_frame",
-    "save_png",
 ]
 
 _lazy.install(__name__)

@@ -23,8 +23,8 @@ from PIL import Image, ImageDraw, ImageFont
 from torch import Tensor
 from torchvision.utils import draw_bounding_boxes, draw_keypoints, draw_segmentation_masks
 
-from ..frame import FRAME_LAYOUT
-from ..geometry import check_intrinsics, project, transform_points
+from .frame import FRAME_LAYOUT
+from .geometry import check_intrinsics, project, transform_points
 
 __all__ = [
     "BOX_EDGES",
