@@ -13,7 +13,7 @@ import pytest
 import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
-from uni6d_tv import demo
+from uni6d_tv.demo import run as demo
 from uni6d_tv.cli.demo import settings_from_args
 from uni6d_tv.demo import DemoSettings, MeanPoseBaseline, chordal_mean_rotation, run_demo
 from uni6d_tv.engine import load_model

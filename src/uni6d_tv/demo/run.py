@@ -252,7 +252,7 @@ class MeanPoseBaseline:
         """
         import torch
 
-        from .geometry import backproject
+        from ..geometry import backproject
 
         boxes = prediction["boxes"].detach().to(torch.float64)
         labels = prediction["labels"].tolist()
@@ -285,7 +285,7 @@ class InMemoryDataset:
     def __init__(self, dataset: Dataset, *, workers: int = 0):
         from torch.utils.data import DataLoader
 
-        from .engine.data import collate_fn
+        from ..engine.data import collate_fn
 
         loader = DataLoader(dataset, batch_size=1, num_workers=workers, collate_fn=collate_fn)
         self.samples: List[Tuple[Tensor, Dict[str, Any]]] = [(frames[0], targets[0]) for frames, targets in loader]
@@ -299,7 +299,7 @@ class InMemoryDataset:
 
 def _demo_objects(names: Sequence[str], pattern_cycles: Optional[float]):
     """The demo's objects and a description of where they came from."""
-    from .synth.objects import procedural_objects, ycb_objects
+    from ..synth.objects import procedural_objects, ycb_objects
 
     pattern = {} if pattern_cycles is None else {"pattern_cycles": pattern_cycles}
     try:
@@ -366,7 +366,7 @@ def _outputs(out_dir: Path) -> Dict[str, Path]:
 
 
 def _prepare_out_dir(out_dir: Path, overwrite: bool) -> Dict[str, Path]:
-    from .engine.checkpoint import check_writable_dir
+    from ..engine.checkpoint import check_writable_dir
 
     out_dir = check_writable_dir(out_dir, what="demo output folder")
     paths = _outputs(out_dir)
@@ -431,11 +431,11 @@ def run_demo(
     """
     import torch
 
-    from .datasets import BOPDataset
-    from .engine import ModelSpec, TrainConfig, fit
-    from .frame import ChannelConfig
-    from .synth.generate import generate_dataset
-    from .synth.scene import SceneConfig
+    from ..datasets import BOPDataset
+    from ..engine import ModelSpec, TrainConfig, fit
+    from ..frame import ChannelConfig
+    from ..synth.generate import generate_dataset
+    from ..synth.scene import SceneConfig
 
     settings = settings if settings is not None else DemoSettings.full()
     paths = _prepare_out_dir(Path(out_dir), overwrite)
@@ -599,11 +599,11 @@ def _evaluate(
     import torch
     from torch.utils.data import DataLoader
 
-    from .engine.data import collate_fn
-    from .engine.device import synchronize
-    from .engine.evaluate import DatasetClasses, PoseSourceComparison, pose_evaluator, time_pose_sources
-    from .overlay import intrinsics_from_frame
-    from .metrics import BopScorer, CocoEvaluator, bop_results_from_prediction, load_bop_images
+    from ..engine.data import collate_fn
+    from ..engine.device import synchronize
+    from ..engine.evaluate import DatasetClasses, PoseSourceComparison, pose_evaluator, time_pose_sources
+    from ..overlay import intrinsics_from_frame
+    from ..metrics import BopScorer, CocoEvaluator, bop_results_from_prediction, load_bop_images
 
     classes = DatasetClasses.of(test_set)
     generator = torch.Generator().manual_seed(seed)
@@ -717,7 +717,7 @@ def _write_overlays(
     """
     import torch
 
-    from .overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png, side_by_side, titled_panel
+    from ..overlay import draw_poses, frame_rgb, intrinsics_from_frame, save_png, side_by_side, titled_panel
 
     folder.mkdir(parents=True, exist_ok=True)
     model_title = "Uni6D" if pose_source is None else f"Uni6D ({pose_source})"
@@ -824,8 +824,8 @@ def _write_reports(
     """Write the tables, the CSVs, the BOP results and the summary; return the printed text."""
     import torch
 
-    from .engine.evaluate import pose_source_table
-    from .metrics import write_bop_results
+    from ..engine.evaluate import pose_source_table
+    from ..metrics import write_bop_results
 
     paths = result.paths
     model_report, baseline_report = scores["model"], scores["baseline"]
