@@ -13,9 +13,10 @@ import pytest
 import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
-from uni6d_tv.demo import run as demo
 from uni6d_tv.cli.demo import settings_from_args
 from uni6d_tv.demo import DemoSettings, MeanPoseBaseline, chordal_mean_rotation, run_demo
+from uni6d_tv.demo import cpu
+from uni6d_tv.demo.run import _BOP_RESULTS_NAME
 from uni6d_tv.engine import load_model
 from uni6d_tv.geometry import project, quaternion_to_rotation_matrix
 
@@ -218,8 +219,8 @@ def test_tiny_demo_end_to_end(tmp_path):
     assert header.startswith("name,class_id,symmetric,count,misses,add_s_auc")
     from uni6d_tv.metrics import bop_results_filename
 
-    assert bop_results_filename("uni6d-demo", "data", "train_synt") == demo._BOP_RESULTS_NAME
-    assert (out / demo._BOP_RESULTS_NAME).read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
+    assert bop_results_filename("uni6d-demo", "data", "train_synt") == _BOP_RESULTS_NAME
+    assert (out / _BOP_RESULTS_NAME).read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
 
     overlays = sorted((out / "overlays").glob("*.png"))
     assert len(overlays) == TINY["num_overlays"] == len(summary["overlays"])
@@ -239,12 +240,12 @@ def test_tiny_demo_end_to_end(tmp_path):
 
 @pytest.mark.parametrize("busy, cores, expected", [(0.1, 2, 2), (0.9, 2, 1), (1.6, 2, 1), (3.0, 8, 5), (9.0, 4, 1)])
 def test_idle_cores_leaves_the_busy_cores_alone(monkeypatch, busy, cores, expected):
-    monkeypatch.setattr(demo, "_busy_cores", lambda seconds: busy)
-    monkeypatch.setattr(demo.os, "cpu_count", lambda: cores)
-    monkeypatch.setattr(torch, "get_num_threads", lambda: cores)  # demo imports torch where it runs
-    assert demo.idle_cores() == expected
+    monkeypatch.setattr(cpu, "_busy_cores", lambda seconds: busy)
+    monkeypatch.setattr(cpu.os, "cpu_count", lambda: cores)
+    monkeypatch.setattr(torch, "get_num_threads", lambda: cores)
+    assert cpu.idle_cores() == expected
 
 
 def test_busy_cores_measures_this_machine():
-    busy = demo._busy_cores(0.05)
+    busy = cpu._busy_cores(0.05)
     assert 0.0 <= busy <= (os.cpu_count() or 1) + 1e-6

@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     )
     from .config import TrainConfig
     from .data import GroupedBatchSampler, SeededDataset, collate_fn
-    from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
+    from .evaluate import DatasetClasses, EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
     from .schedule import build_lr_scheduler, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
@@ -67,6 +67,8 @@ __all__ = [
     "fit_evaluator",
     "DatasetClasses",
     "EvaluationResult",
+    "predictions",
+    "PredictedBatch",
     "predict",
     "read_rgbd",
     "parse_intrinsics",

@@ -12,7 +12,7 @@ import math
 import statistics
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -27,10 +27,12 @@ __all__ = [
     "EvaluationResult",
     "PoseSourceComparison",
     "PoseSourceRow",
+    "PredictedBatch",
     "evaluate",
     "fit_evaluator",
     "pose_evaluator",
     "pose_source_table",
+    "predictions",
     "time_pose_sources",
 ]
 
@@ -270,6 +272,91 @@ def pose_source_table(rows: Sequence[PoseSourceRow], *, markdown: bool = False) 
     return "\n".join(lines) + "\n"
 
 
+@dataclass
+class PredictedBatch:
+    """One batch of a dataset with the model's outputs, from :func:`predictions`.
+
+    Attributes:
+        frames (list[Tensor]): the frames, on the model's device.
+        targets (list[dict]): their targets, with plain tensors (no tv_tensors).
+        outputs (list[dict]): the model's outputs, on the CPU.
+        seconds_per_image (float): the model's time on the batch per image.
+        candidates (list[dict], optional): with ``pose_candidates``, the outputs of a second,
+            untimed pass that also hold every pose source's candidate; otherwise None.
+    """
+
+    frames: List[Tensor]
+    targets: List[Dict[str, Any]]
+    outputs: List[Dict[str, Tensor]]
+    seconds_per_image: float
+    candidates: Optional[List[Dict[str, Tensor]]] = None
+
+
+@torch.no_grad()
+def predictions(
+    model: nn.Module,
+    dataset: Dataset,
+    *,
+    device: torch.device | str = "cpu",
+    batch_size: int = 1,
+    workers: int = 0,
+    progress: bool = False,
+    pose_candidates: bool = False,
+) -> Iterator[PredictedBatch]:
+    """Run a pose model in eval mode over a dataset, one batch at a time.
+
+    Args:
+        model (nn.Module): a Uni6D model (eval outputs with ``rotations`` and ``translations``).
+        dataset (Dataset): yields ``(frame, target)``; batches whose frames were all skipped as
+            bad (``None``) are left out.
+        device (torch.device or str): where the model runs.
+        batch_size (int): images per forward pass.
+        workers (int): DataLoader workers.
+        progress (bool): show a tqdm bar.
+        pose_candidates (bool): also run each batch with ``return_pose_candidates``, untimed, for
+            every pose source's candidate (``uni6d_tv.models.pose_output_keys``). It is a second
+            pass so that ``seconds_per_image`` (and the BOP results' times) stay the model's
+            own: computing every candidate costs more than any one source.
+
+    Yields:
+        PredictedBatch: the frames, targets and outputs of each batch, and the model's time.
+
+    Raises:
+        ValueError: a model whose outputs have no poses.
+    """
+    device = torch.device(device)
+    model.eval().to(device)
+    loader = DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=collate_fn)
+    for frames, targets in tqdm(loader, desc="eval", disable=not progress, dynamic_ncols=True):
+        if not frames:  # every frame of the batch was skipped as bad
+            continue
+        frames = [f.to(device) for f in frames]
+        started = time.perf_counter()
+        outputs = model(frames)
+        synchronize(device)
+        elapsed = (time.perf_counter() - started) / len(frames)
+        outputs = [{k: v.cpu() for k, v in out.items()} for out in outputs]
+        if outputs and "rotations" not in outputs[0]:
+            raise ValueError(
+                f"{type(model).__name__} returns {sorted(outputs[0])} without rotations/translations: "
+                "pose evaluation needs a Uni6D model"
+            )
+        targets = [{k: (v.as_subclass(Tensor) if isinstance(v, Tensor) else v) for k, v in t.items()} for t in targets]
+        candidates = _candidate_outputs(model, frames) if pose_candidates else None
+        yield PredictedBatch(frames, targets, outputs, elapsed, candidates)
+
+
+def _candidate_outputs(model: nn.Module, frames: List[Tensor]) -> List[Dict[str, Tensor]]:
+    """The model's outputs with every pose source's candidate, on the CPU."""
+    saved = model.return_pose_candidates
+    model.return_pose_candidates = True
+    try:
+        outputs = model(frames)
+    finally:
+        model.return_pose_candidates = saved
+    return [{k: v.cpu() for k, v in out.items()} for out in outputs]
+
+
 @torch.no_grad()
 def evaluate(
     model: nn.Module,
@@ -284,6 +371,7 @@ def evaluate(
     progress: bool = False,
     compare_pose_sources: bool = False,
     timing_images: int = 8,
+    on_batch: Optional[Callable[[PredictedBatch], None]] = None,
 ) -> EvaluationResult:
     """Evaluate a pose model on a dataset.
 
@@ -291,7 +379,7 @@ def evaluate(
         model (nn.Module): a Uni6D model (eval outputs with ``rotations`` and ``translations``).
         dataset (Dataset): yields ``(frame, target)``; targets need ``image_id``.
         device (torch.device or str): where the model runs.
-        classes (DatasetClasses, optional): default :meth:`DatasetClasses.of` the dataset.
+        classes (DatasetClasses, optional): default the dataset's ``classes``.
         batch_size (int): images per forward pass.
         workers (int): DataLoader workers.
         score_threshold (float): detections below this score are ignored by the pose metrics.
@@ -301,9 +389,11 @@ def evaluate(
         progress (bool): show a tqdm bar.
         compare_pose_sources (bool): also score every pose source of a Uni6D model on the same
             detections (a second, untimed pass per batch with ``return_pose_candidates``), and
-            time what each adds on the first ``timing_images`` images
-            (:func:`time_pose_sources`); the rows go to ``pose_sources``.
+            time what each adds on the first ``timing_images``
+            images (:func:`time_pose_sources`); the rows go to ``pose_sources``.
         timing_images (int): images the pose-source timing runs on.
+        on_batch (callable, optional): called with each :class:`PredictedBatch` after it is
+            scored, e.g. to score another estimator on the same detections.
 
     Returns:
         EvaluationResult: the pose report, COCO statistics and BOP results.
@@ -315,46 +405,35 @@ def evaluate(
 
     if len(dataset) == 0:
         raise ValueError("the evaluation dataset is empty: expected at least one (frame, target) sample")
-    device = torch.device(device)
     classes = classes if classes is not None else DatasetClasses.of(dataset)
     image_keys = image_keys if image_keys is not None else getattr(dataset, "image_keys", None)
     poses = pose_evaluator(classes, score_threshold=score_threshold)
     coco = CocoEvaluator(iou_types=("bbox", "segm"))
     bop_results: List[Any] = []
     bop_coco_results: List[Dict[str, Any]] = []
-    model.eval().to(device)
-    loader = DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=collate_fn)
     seconds, images_done = 0.0, 0
     comparison = PoseSourceComparison(classes, score_threshold=score_threshold) if compare_pose_sources else None
     timing_batches: List[List[Tensor]] = []
-    for frames, targets in tqdm(loader, desc="eval", disable=not progress, dynamic_ncols=True):
-        if not frames:  # every frame of the batch was skipped as bad
-            continue
-        frames = [f.to(device) for f in frames]
-        started = time.perf_counter()
-        outputs = model(frames)
-        synchronize(device)
-        elapsed = (time.perf_counter() - started) / len(frames)
+    # a model may know classes this dataset does not label: they have no BOP object id
+    known_labels = torch.tensor(sorted(classes.obj_ids))
+    batches = predictions(
+        model, dataset, device=device, batch_size=batch_size, workers=workers, progress=progress,
+        pose_candidates=compare_pose_sources,
+    )  # fmt: skip
+    for batch in batches:
+        frames, targets, outputs, elapsed = batch.frames, batch.targets, batch.outputs, batch.seconds_per_image
         seconds += elapsed * len(frames)
         images_done += len(frames)
-        outputs = [{k: v.cpu() for k, v in out.items()} for out in outputs]
-        if outputs and "rotations" not in outputs[0]:
-            raise ValueError(
-                f"{type(model).__name__} returns {sorted(outputs[0])} without rotations/translations: "
-                "pose evaluation needs a Uni6D model"
-            )
-        targets = [{k: (v.as_subclass(Tensor) if isinstance(v, Tensor) else v) for k, v in t.items()} for t in targets]
         poses.update(outputs, targets)
         coco.update(outputs, targets)
         if comparison is not None:
-            comparison.update(_candidate_outputs(model, frames), targets)
+            comparison.update(batch.candidates, targets)
             if sum(len(b) for b in timing_batches) < timing_images:
                 timing_batches.append(frames)
         for output, target in zip(outputs, targets):
             image_id = int(target["image_id"])
             scene_id, im_id = image_keys[image_id] if image_keys is not None else (0, image_id)
-            # a model may know classes this dataset does not label: they have no BOP object id
-            known = torch.isin(output["labels"], torch.tensor(sorted(classes.obj_ids)))
+            known = torch.isin(output["labels"], known_labels)
             bop_results += bop_results_from_prediction(
                 {k: output[k][known] for k in ("labels", "scores", "rotations", "translations")},
                 scene_id=int(scene_id),
@@ -369,21 +448,12 @@ def evaluate(
                 time=elapsed,
                 obj_ids=classes.obj_ids,
             )
+        if on_batch is not None:
+            on_batch(batch)
     rows = comparison.compute(time_pose_sources(model, timing_batches)) if comparison is not None else []
     return EvaluationResult(
         poses.compute(), coco.compute(), bop_results, seconds / max(images_done, 1), bop_coco_results, rows
     )
-
-
-def _candidate_outputs(model: nn.Module, frames: List[Tensor]) -> List[Dict[str, Tensor]]:
-    """The model's outputs with every pose source's candidate, on the CPU."""
-    saved = model.return_pose_candidates
-    model.return_pose_candidates = True
-    try:
-        outputs = model(frames)
-    finally:
-        model.return_pose_candidates = saved
-    return [{k: v.cpu() for k, v in out.items()} for out in outputs]
 
 
 def fit_evaluator(classes: Optional[DatasetClasses] = None, **kwargs: Any):

@@ -1,0 +1,177 @@
+"""The demo's reports: the printed table, Markdown, CSV, BOP results and ``summary.json`` (:func:`write_reports`)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from typing import TYPE_CHECKING, Any, List, Mapping, Tuple
+
+import torch
+
+from ..engine.evaluate import pose_source_table
+from ..metrics import write_bop_results
+from .evaluation import DemoScores
+from .settings import DemoSettings
+
+if TYPE_CHECKING:
+    from .run import DemoResult
+
+__all__ = ["write_reports"]
+
+_HEADLINE = (
+    ("ADD-S AUC", "add_s_auc", 100.0),
+    ("ADD(S) AUC", "add_or_add_s_auc", 100.0),
+    ("ADD-S < 2 cm", "add_s_accuracy", 100.0),
+    ("ADD(S) < 0.1 d", "add_or_add_s_accuracy", 100.0),
+    ("mean t error (cm)", "translation_error", 100.0),
+)
+
+
+def _number(value: float, scale: float) -> str:
+    return "-" if value is None or math.isnan(value) else f"{scale * value:.2f}"
+
+
+def _comparison_rows(result: DemoResult) -> List[Tuple[str, str, str]]:
+    rows = [(name, _number(result.model[key], scale), _number(result.baseline[key], scale)) for name, key, scale in _HEADLINE]
+    return rows
+
+
+def _best_source_line(result: DemoResult) -> str:
+    """The best pose source (by ADD(S) AUC, then ADD-S AUC) against the baseline."""
+    if not result.pose_sources:
+        return ""
+    best = max(result.pose_sources, key=lambda s: (result.pose_sources[s]["add_or_add_s_auc"], result.pose_sources[s]["add_s_auc"]))
+    scores, baseline = result.pose_sources[best], result.baseline
+    parts = [
+        f"{name} {100 * scores[key]:.2f} vs {100 * baseline[key]:.2f}"
+        for name, key in (("ADD-S AUC", "add_s_auc"), ("ADD(S) AUC", "add_or_add_s_auc"),
+                          ("ADD-S < 2 cm", "add_s_accuracy"), ("ADD(S) < 0.1 d", "add_or_add_s_accuracy"))
+    ]  # fmt: skip
+    return (
+        f"Best pose source: {best} (+{scores['ms_added']:.1f} ms per image over rt) against the baseline: "
+        + ", ".join(parts) + "."
+    )
+
+
+def _verdict(result: DemoResult) -> str:
+    model, baseline = 100 * result.model["add_s_auc"], 100 * result.baseline["add_s_auc"]
+    best = _best_source_line(result)
+    return _model_verdict(result, model, baseline) + (f"\n{best}" if best else "")
+
+
+def _model_verdict(result: DemoResult, model: float, baseline: float) -> str:
+    if result.learned:
+        return (
+            f"The model beats the baseline: ADD-S AUC {model:.2f} vs {baseline:.2f} "
+            f"(+{model - baseline:.2f} points), so its pose heads learned from the data."
+        )
+    return (
+        f"WARNING: the model does NOT beat the baseline: ADD-S AUC {model:.2f} vs {baseline:.2f}. "
+        "In this run its pose heads did not learn more than each class's mean pose; train longer "
+        "(run without --quick) or see the training log."
+    )
+
+
+def _duration(seconds: float) -> str:
+    minutes, rest = divmod(int(round(seconds)), 60)
+    return f"{minutes}m{rest:02d}s" if minutes else f"{rest}s"
+
+
+def _finite(value: Any) -> Any:
+    """``value`` with NaN and inf floats replaced by None, for strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def write_reports(
+    result: DemoResult,
+    scores: DemoScores,
+    settings: DemoSettings,
+    fit_result: Any,
+    source: str,
+    num_test: int,
+    seed: int,
+) -> str:
+    """Write the tables, the CSVs, the BOP results and the summary; return the printed text."""
+    paths = result.paths
+    model_report, baseline_report = scores.model.report, scores.baseline
+    coco = result.coco
+    width, height = settings.image_size
+    instances = model_report.pooled.count
+    last_epoch = fit_result.history[-1] if fit_result.history else {}
+    title = "uni6d demo: Uni6D (ResNet-18 FPN, trained from scratch) vs a mean-pose baseline"
+    context = [
+        f"data:     {settings.num_train} training and {num_test} held-out synthetic RGB-D images at {width}x{height} "
+        f"of {len(settings.objects)} objects ({source}); seed {seed}",
+        f"training: {fit_result.epochs_done} epochs, {fit_result.global_step} steps, "
+        f"final epoch loss {last_epoch.get('loss', math.nan):.3f}",
+        "baseline: each class's mean training pose (chordal mean rotation, mean depth) on the ray "
+        "through the centre of the model's own detected box",
+    ]
+    rows = _comparison_rows(result)
+    name_width = max(len(r[0]) for r in rows)
+    comparison = [f"{'':{name_width}}  {'Uni6D':>8}  {'baseline':>8}"]
+    comparison += [f"{name:{name_width}}  {m:>8}  {b:>8}" for name, m, b in rows]
+    detection = (
+        f"detection (COCO, model): bbox mAP {100 * coco['bbox']['AP']:.1f} (AP50 {100 * coco['bbox']['AP50']:.1f}), "
+        f"segm mAP {100 * coco['segm']['AP']:.1f} (AP50 {100 * coco['segm']['AP50']:.1f})"
+    )
+    source_rows = scores.model.pose_sources
+    verdict_markdown = "\n\n".join(f"**{line}**" for line in _verdict(result).splitlines())
+    times = ", ".join(f"{name} {_duration(value)}" for name, value in result.seconds.items())
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    times += f" ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load:.1f} at the end)"
+    where = [f"  {name:<19} {path}" for name, path in paths.items()]
+
+    text = "\n".join(
+        [title, *context, "",
+         f"Pose accuracy on the held-out images, pooled over {instances} objects (scores in %; AUC over 0-10 cm):",
+         *comparison, f"(Uni6D: pose source {result.pose_source})", "",
+         "Every pose source on the same detections (pooled, %; +ms/image over the RT head, measured):",
+         pose_source_table(source_rows), _verdict(result), "",
+         "Uni6D per object (* = symmetric, scored with ADD-S):", model_report.to_text(),
+         "Baseline per object:", baseline_report.to_text(),
+         f"Uni6D, {scores.bop.to_text()}",
+         detection, f"times: {times}", "",
+         "overlays: ground truth | Uni6D | baseline (masks, 3D boxes of the posed models)",
+         "outputs:", *where]  # fmt: skip
+    )
+    markdown = "\n".join(
+        [f"# {title}", "", *[f"- {line}" for line in context], "",
+         f"## Pose accuracy, pooled over {instances} objects (%, AUC over 0-10 cm)", "",
+         "| metric | Uni6D | baseline |", "| --- | ---: | ---: |", *[f"| {n} | {m} | {b} |" for n, m, b in rows], "",
+         f"Uni6D's pose source: {result.pose_source}.", "", "## Every pose source, same detections", "",
+         pose_source_table(source_rows, markdown=True), "",
+         verdict_markdown, "", "## Uni6D per object", "", model_report.to_markdown(),
+         "## Baseline per object", "", baseline_report.to_markdown(),
+         "## Uni6D, BOP 2019 average recall (%)", "", scores.bop.to_markdown(), f"{detection}", "", f"Times: {times}.", ""]  # fmt: skip
+    )
+    paths["table_text"].write_text(text + "\n")
+    paths["table_markdown"].write_text(markdown)
+    model_report.to_csv(paths["table_csv_model"])
+    baseline_report.to_csv(paths["table_csv_baseline"])
+    if scores.model.bop_results:  # the BOP toolkit rejects a results file without estimates
+        write_bop_results(paths["bop_results"], scores.model.bop_results)
+    summary = {
+        "model": result.model,
+        "baseline": result.baseline,
+        "learned": result.learned,
+        "pose_source": result.pose_source,
+        "pose_sources": result.pose_sources,
+        "coco": coco,
+        "bop": scores.bop.as_json(),
+        "seconds": result.seconds,
+        "seed": seed,
+        "settings": settings.to_dict(),
+        "objects_source": source,
+        "paths": {name: str(path) for name, path in paths.items()},
+        "overlays": [str(p) for p in result.overlays],
+    }
+    paths["summary"].write_text(json.dumps(_finite(summary), indent=2) + "\n")
+    return text
