@@ -27,7 +27,8 @@ import torch
 
 from _common import load_average, print_header
 from uni6d_tv.metrics import BopResult, BopScorer, open_bop_split
-from uni6d_tv.synth import SceneConfig, default_objects, generate_dataset, has_embree, procedural_objects
+from uni6d_tv.renderer import has_embree
+from uni6d_tv.synth import SceneConfig, default_objects, generate_dataset, procedural_objects
 
 
 def _noisy_rotation(rng: np.random.Generator, degrees: float) -> np.ndarray:

@@ -25,7 +25,7 @@ from uni6d_tv.synth.bop_writer import ImageWriter
 from uni6d_tv.synth.compose import ImageSynthesizer
 from uni6d_tv.synth.generate import generate_dataset
 from uni6d_tv.synth.objects import default_objects, load_models_dir
-from uni6d_tv.synth.renderer import has_embree
+from uni6d_tv.renderer import has_embree
 
 
 def timed_run(objects, size, num_images, workers, seed=0):

@@ -16,7 +16,7 @@ from uni6d_tv import ObjectCoordinates, RGBDFrame
 from uni6d_tv.datasets import BOPDataset, read_bop_test_targets
 from uni6d_tv.synth.generate import generate_dataset
 from uni6d_tv.synth.objects import procedural_objects
-from uni6d_tv.synth.renderer import RaycastRenderer
+from uni6d_tv.renderer import RaycastRenderer
 
 WIDTH, HEIGHT = 96, 72
 K = np.array([[100.0, 0.0, 47.5], [0.0, 100.0, 35.5], [0.0, 0.0, 1.0]])

@@ -12,7 +12,7 @@ from torchvision import tv_tensors
 
 from uni6d_tv import ObjectCoordinates, RGBDFrame, frame_points
 from uni6d_tv.datasets import DepthHoleFilling, YCBVideoDataset, load_ycbv_models
-from uni6d_tv.synth.renderer import RaycastRenderer
+from uni6d_tv.renderer import RaycastRenderer
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 needs_data = pytest.mark.skipif(not (DATA / "ycbv").is_dir(), reason=f"reference data {DATA / 'ycbv'} is absent")

@@ -14,7 +14,7 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src"
 HEAVY = ("torch", "torchvision", "numpy", "cv2", "trimesh", "scipy", "pycocotools")
 LIBRARY = (
-    "uni6d_tv.engine.train", "uni6d_tv.engine.evaluate", "uni6d_tv.datasets", "uni6d_tv.metrics", "uni6d_tv.synth.renderer",
+    "uni6d_tv.engine.train", "uni6d_tv.engine.evaluate", "uni6d_tv.datasets", "uni6d_tv.metrics", "uni6d_tv.renderer",
     "uni6d_tv.demo.run",
 )
 

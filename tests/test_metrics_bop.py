@@ -25,7 +25,8 @@ from uni6d_tv.metrics import (
     vsd_error,
     write_bop_results,
 )
-from uni6d_tv.synth import RaycastRenderer, SceneConfig, generate_dataset, procedural_objects
+from uni6d_tv.renderer import RaycastRenderer
+from uni6d_tv.synth import SceneConfig, generate_dataset, procedural_objects
 
 LMO_MODELS_EVAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models_eval"
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])

@@ -12,7 +12,7 @@ from uni6d_tv.synth.bop_writer import DEPTH_SCALE
 from uni6d_tv.synth.compose import ImageSynthesizer
 from uni6d_tv.synth.generate import generate_dataset
 from uni6d_tv.synth.objects import procedural_objects
-from uni6d_tv.synth.renderer import pixel_rays
+from uni6d_tv.renderer import pixel_rays
 from uni6d_tv.synth.scene import SceneConfig
 from uni6d_tv.synth.shading import DepthNoise
 

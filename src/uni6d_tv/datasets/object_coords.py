@@ -1,7 +1,7 @@
 """Object-coordinate targets rendered at the ground-truth poses, when a dataset has none.
 
 YCB-Video ships a ``vertmap`` per frame; BOP datasets and one's own data do not. Then the
-models are ray cast at the ground-truth poses with :class:`uni6d_tv.synth.renderer.RaycastRenderer`
+models are ray cast at the ground-truth poses with :class:`uni6d_tv.renderer.RaycastRenderer`
 and each pixel takes the object-frame point of the surface it sees.
 
 Convention: metres, object frame; ``R @ abc + t`` is the pixel's camera point.
@@ -63,7 +63,7 @@ class ObjectCoordinateRenderer:
             ndarray: ``[H, W, 3]`` float32 object coordinates, 0 elsewhere.
         """
         if self._renderer is None:
-            from ..synth.renderer import RaycastRenderer
+            from ..renderer import RaycastRenderer
 
             self._renderer = RaycastRenderer(self.meshes)
         height, width = masks.shape[-2:]

@@ -324,7 +324,7 @@ class _DistanceCrop:
 
 def _ray_lengths(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """``[H, W]`` length of each pixel's ray per unit of depth: distance = depth * this."""
-    from ..synth.renderer import pixel_rays
+    from ..renderer import pixel_rays
 
     vs, us = np.mgrid[0:height, 0:width]
     return np.linalg.norm(pixel_rays(K, us.ravel(), vs.ravel()), axis=1).reshape(height, width)
@@ -387,7 +387,7 @@ def vsd_error(
     ``V* = D* > 0 and (D* - D_I <= delta or D_I missing)`` and
     ``V = (D > 0 and (D - D_I <= delta or D_I missing)) or (V* and D > 0)``; then
     ``e = 1 - |{p in V and V*: |D(p) - D*(p)| < tau}| / |V or V*|``, and 1 when the union is
-    empty. Rendering uses the package's ray caster (:class:`uni6d_tv.synth.RaycastRenderer`).
+    empty. Rendering uses the package's ray caster (:class:`uni6d_tv.renderer.RaycastRenderer`).
     The ray lengths come from ``K^-1`` exactly (a skewed ``K`` included; the toolkit ignores
     the skew, which BOP cameras do not have).
     This function scores one pair; :class:`BopScorer` renders each pose once and scores all
@@ -405,7 +405,7 @@ def vsd_error(
     Returns:
         ndarray: ``[T]`` errors in ``[0, 1]``, one per ``tau``.
     """
-    from ..synth.renderer import RaycastRenderer
+    from ..renderer import RaycastRenderer
 
     depth = np.asarray(depth, dtype=np.float64)
     K = np.asarray(K, dtype=np.float64)
@@ -830,7 +830,7 @@ class BopScorer:
         self._view = None
         self._ray_lengths_cache: Tuple[Any, Optional[np.ndarray]] = (None, None)
         if "vsd" in self.errors:
-            from ..synth.renderer import RaycastRenderer
+            from ..renderer import RaycastRenderer
 
             meshless = sorted(obj_id for obj_id, model in self.models.items() if model.mesh is None)
             if meshless:

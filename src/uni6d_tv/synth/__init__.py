@@ -1,7 +1,7 @@
 """Synthetic RGB-D scenes from meshes, written as a BOP dataset.
 
-:mod:`~uni6d_tv.synth.renderer` ray-casts depth, instance ids and object coordinates of meshes
-at given poses. Around it: :mod:`~uni6d_tv.synth.objects` (built-in YCB or procedural objects,
+:mod:`uni6d_tv.renderer` (shared with the datasets) ray-casts depth, instance ids and object
+coordinates of meshes at given poses. Around it: :mod:`~uni6d_tv.synth.objects` (built-in YCB or procedural objects,
 mesh folders), :mod:`~uni6d_tv.synth.symmetry` (the symmetries a mesh has, as BOP entries),
 :mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras),
 :mod:`~uni6d_tv.synth.shading` (textures, procedural patterns, Lambert shading, backgrounds,
@@ -14,8 +14,7 @@ Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; pixel ``(u, v)
 row)`` with integer pixel centres (see :mod:`uni6d_tv.geometry`). The files written follow
 BOP's conventions (millimetres, ``depth * depth_scale`` = mm).
 
-Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
-command modules kept here import without torch.
+Each name below loads its module on first use (:mod:`uni6d_tv._lazy`).
 """
 
 from typing import TYPE_CHECKING
@@ -27,15 +26,10 @@ if TYPE_CHECKING:
     from .compose import ImageSynthesizer, SyntheticImage
     from .generate import generate_dataset
     from .objects import ObjectModel, default_objects, load_models_dir, procedural_objects, ycb_objects
-    from .renderer import RaycastRenderer, RenderResult, has_embree, pixel_rays
     from .scene import Scene, SceneConfig
     from .shading import Appearance, DepthNoise
 
 __all__ = [
-    "RaycastRenderer",
-    "RenderResult",
-    "has_embree",
-    "pixel_rays",
     "ObjectModel",
     "default_objects",
     "load_models_dir",

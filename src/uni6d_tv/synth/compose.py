@@ -15,7 +15,7 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from .objects import ObjectModel
-from .renderer import RaycastRenderer, RenderResult
+from ..renderer import RaycastRenderer, RenderResult
 from .scene import Scene, SceneConfig, sample_scene
 from .shading import BACKGROUNDS, DepthNoise, lambert
 

@@ -63,10 +63,6 @@ class RenderResult:
     normals: np.ndarray
     silhouettes: np.ndarray
 
-    def visible_mask(self, index: int) -> np.ndarray:
-        """``[H, W]`` bool visible (occlusion-aware) mask of the ``index``-th rendered object."""
-        return self.instance == index
-
 
 def pixel_rays(K: np.ndarray, us: np.ndarray, vs: np.ndarray, rotation: np.ndarray | None = None) -> np.ndarray:
     """Camera-frame ray directions ``K^-1 [u, v, 1]`` of pixels (their camera ``z`` is 1).

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from uni6d_tv.synth import renderer as renderer_module
-from uni6d_tv.synth.renderer import RaycastRenderer, pixel_rays
+from uni6d_tv import renderer as renderer_module
+from uni6d_tv.renderer import RaycastRenderer, pixel_rays
 
 WIDTH, HEIGHT = 96, 72
 K = np.array([[90.0, 0.0, 47.3], [0.0, 92.0, 35.8], [0.0, 0.0, 1.0]])
