@@ -46,10 +46,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REPO_ROOT, SHARED_YCBV_MODELS, cpu_model, load_average  # noqa: E402
 from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_SYMMETRIC_IDS  # noqa: E402
-from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
-from uni6d_tv.engine.evaluate import DatasetClasses, evaluate  # noqa: E402
+from uni6d_tv.engine import TrainConfig, fit, model_spec_for  # noqa: E402
+from uni6d_tv.engine.evaluate import evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
-from uni6d_tv.models import uni6d_resnet18_fpn  # noqa: E402
 from uni6d_tv.transforms import Uni6DPresetTrain  # noqa: E402
 
 RESULTS_DIR = REPO_ROOT / "benchmarks" / "results" / "ablation"
@@ -195,7 +194,7 @@ def load_data(work_dir: Path, settings: Settings, models_dir: Path):
 # --- model ---------------------------------------------------------------------------------
 
 
-def build_model(run: Run, settings: Settings, train_frames, num_classes: int, object_points, symmetric) -> torch.nn.Module:
+def build_model(run: Run, settings: Settings, train: BOPDataset, train_frames, symmetric) -> torch.nn.Module:
     """The light Uni6D: ResNet-18-FPN, ``head_width``-wide heads, few proposals and RoIs.
 
     The box, RT, mask and abc heads are torchvision's and Uni6D's own layers, only narrower
@@ -207,12 +206,12 @@ def build_model(run: Run, settings: Settings, train_frames, num_classes: int, ob
     width = settings.head_width
     height = settings.size[1]
     min_size = settings.augmented_min_sizes if run.spatial_augmentation else (height,)
-    return uni6d_resnet18_fpn(
-        weights_backbone=None,
-        num_classes=num_classes,
+    return model_spec_for(
+        train,
+        "uni6d_resnet18_fpn",
         channels=ChannelConfig.from_frames(train_frames, run.channels),
-        object_points=object_points,
         symmetric_classes=symmetric,
+        weights_backbone=None,
         loss_weights={"abc": run.abc_weight},
         min_size=min_size,
         max_size=math.ceil(max(min_size) * settings.size[0] / height),
@@ -225,7 +224,7 @@ def build_model(run: Run, settings: Settings, train_frames, num_classes: int, ob
         box_batch_size_per_image=64,
         box_score_thresh=0.0,
         box_detections_per_img=20,
-    )
+    ).build()
 
 
 def train_transforms(run: Run):
@@ -284,7 +283,7 @@ def execute(
     symmetric = _symmetric_labels(settings)
     train_set = InMemory(train, train_transforms(run))
     train_frames = (frame for frame, _ in train_set.samples)
-    model = build_model(run, settings, train_frames, train.num_classes, train.object_points(), symmetric)
+    model = build_model(run, settings, train, train_frames, symmetric)
     iters_per_epoch = math.ceil(len(train_set) / settings.batch_size)
     epochs = math.ceil(settings.steps / iters_per_epoch)
     config = TrainConfig(
@@ -324,7 +323,7 @@ def execute(
     log = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()] if log_path.is_file() else []
     last_losses = [r for r in log if r.get("type") == "iter"][-4:]
 
-    classes = dataclasses.replace(DatasetClasses.of(test_samples.dataset), symmetric=symmetric)
+    classes = dataclasses.replace(test_samples.dataset.classes, symmetric=symmetric)
     started = time.perf_counter()
     evaluation = evaluate(model, test_samples, classes=classes, batch_size=4)
     eval_seconds = time.perf_counter() - started

@@ -95,7 +95,7 @@ def _training_run(model_name: str, args, device: torch.device):
         arch=args.arch,
     )
     torch.manual_seed(0)
-    model = bench_train.build_models(build_args, dataset.num_classes, dataset.object_points(), dataset.symmetric_labels)
+    model = bench_train.build_models(build_args, dataset.classes.num_classes, dataset.classes.object_points(), dataset.classes.symmetric)
     model = model[model_name].train().to(device)
     if model_name == "stock":
         images = stock_inputs(frames)

@@ -90,7 +90,7 @@ def main(argv=None) -> None:
     stock_targets = [{k: t[k] for k in _STOCK_KEYS} for t in targets]
 
     torch.manual_seed(0)
-    models = build_models(args, dataset.num_classes, dataset.object_points(), dataset.symmetric_labels)
+    models = build_models(args, dataset.classes.num_classes, dataset.classes.object_points(), dataset.classes.symmetric)
     optimizers, scalers = {}, {}
     for name, model in models.items():
         model.train().to(device)
@@ -134,7 +134,7 @@ def main(argv=None) -> None:
         f"batch of {args.batch} synthetic {args.size[0]}x{args.size[1]} scenes ({instances} instances, "
         f"{'YCB-Video meshes' if models_dir else 'built-in objects'}), network at min_size="
         f"{models['stock'].transform.min_size[0]} max_size={models['stock'].transform.max_size}, {args.arch}-FPN, "
-        f"{dataset.num_classes} classes, device {device}, amp={args.amp}, {args.repeats} alternating steps each after "
+        f"{dataset.classes.num_classes} classes, device {device}, amp={args.amp}, {args.repeats} alternating steps each after "
         f"{args.warmup} warm-up round(s); step = forward + backward + SGD step"
     )
     print(f"Uni6D channels: {models['uni6d'].channels.describe()}")

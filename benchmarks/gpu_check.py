@@ -36,7 +36,7 @@ from uni6d_tv.datasets import BOPDataset, YCBV_CLASSES, YCBV_SYMMETRIC_IDS  # no
 from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
 from uni6d_tv.engine.data import collate_fn, spread_frames  # noqa: E402
 from uni6d_tv.engine.device import synchronize, to_device  # noqa: E402
-from uni6d_tv.engine.evaluate import DatasetClasses, evaluate  # noqa: E402
+from uni6d_tv.engine.evaluate import evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
 from uni6d_tv.models import uni6d_resnet18_fpn, uni6d_resnet50_fpn  # noqa: E402
 
@@ -64,10 +64,10 @@ def generate(out: Path, objects, num_images: int, size, seed: int, workers: int)
 
 def symmetric_labels(dataset: BOPDataset):
     """The dataset's own symmetric labels, or YCB-Video's for YCB objects (meshes carry none)."""
-    if dataset.symmetric_labels:
-        return dataset.symmetric_labels
+    if dataset.classes.symmetric:
+        return dataset.classes.symmetric
     ycbv = {YCBV_CLASSES[i - 1] for i in YCBV_SYMMETRIC_IDS}
-    return tuple(label for label, name in dataset.class_names.items() if name in ycbv)
+    return tuple(label for label, name in dataset.classes.names.items() if name in ycbv)
 
 
 # the dry run's toy model: torchvision's own knobs turned down, so a CPU step takes seconds
@@ -84,8 +84,8 @@ def build(args, dataset: BOPDataset, symmetric, channels: ChannelConfig):
         **(_DRY_RUN_MODEL if args.dry_run else {}),
         channels=channels,
         weights_backbone=args.weights_backbone,
-        num_classes=dataset.num_classes,
-        object_points=dataset.object_points(),
+        num_classes=dataset.classes.num_classes,
+        object_points=dataset.classes.object_points(),
         symmetric_classes=symmetric,
         min_size=height,
         max_size=max(args.size),
@@ -217,7 +217,7 @@ def main(argv=None) -> None:
     train_seconds = time.perf_counter() - train_started
     _stage(f"trained {steps} steps in {train_seconds:.0f} s", started)
 
-    classes = dataclasses.replace(DatasetClasses.of(test), symmetric=tuple(symmetric))
+    classes = dataclasses.replace(test.classes, symmetric=tuple(symmetric))
     result = evaluate(model, test, device=device, classes=classes, batch_size=4, workers=args.workers)
     _stage(f"evaluated {len(test)} scenes", started)
     print(result.report.to_text())

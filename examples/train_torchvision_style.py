@@ -143,7 +143,7 @@ def main(argv=None):
     # use our dataset and defined transformations
     dataset = BOPDataset(data_root, args.split, transforms=get_transform(train=True))
     dataset_test = BOPDataset(data_root, args.split, transforms=get_transform(train=False))
-    num_classes = dataset.num_classes
+    num_classes = dataset.classes.num_classes
 
     # split the dataset in train and test set
     num_test = max(1, len(dataset) // 5)
@@ -164,8 +164,8 @@ def main(argv=None):
     height, width = dataset.get_height_and_width(0)
     model_kwargs = dict(
         num_classes=num_classes,
-        object_points=dataset.object_points(),
-        symmetric_classes=dataset.symmetric_labels,
+        object_points=dataset.classes.object_points(),
+        symmetric_classes=dataset.classes.symmetric,
         channels=uni6d_tv.ChannelConfig(reference_size=(width, height)),
         weights_backbone="cached",
         min_size=height,
@@ -194,7 +194,7 @@ def main(argv=None):
     # save it with its builder arguments, so that predict_rgbd.py / `uni6d predict` rebuild it
     out.mkdir(parents=True, exist_ok=True)
     spec = ModelSpec(args.arch, {**model_kwargs, "weights_backbone": None})
-    metadata = {"class_names": dataset.class_names, "obj_ids": {v: k for k, v in dataset.label_map.items()}}
+    metadata = dataset.classes.checkpoint_metadata()
     checkpoint = {"format": CHECKPOINT_FORMAT, "model_spec": spec.to_dict(), "model": model.state_dict(), "metadata": metadata}
     path = save_checkpoint(checkpoint, out / "model.pt")
     print(f"saved {path}")

@@ -136,8 +136,10 @@ def test_masks_boxes_and_object_coordinates_match_the_render(bop_folder):
 def test_label_map_selection_and_full_masks(bop_folder):
     root, renders = bop_folder
     ds = BOPDataset(root, "train", label_map={5: 1}, mask_type="mask")
-    assert ds.num_classes == 2 and ds.class_names == {1: "obj_000005"} and ds.symmetric_labels == (1,)
-    assert ds.object_points().shape == (2, 1024, 3)
+    classes = ds.classes
+    assert classes.num_classes == 2 and classes.names == {1: "obj_000005"} and classes.symmetric == (1,)
+    assert classes.obj_ids == {1: 5} and classes.label_map == {5: 1} and classes.diameters == {1: ds.models[5].diameter}
+    assert classes.object_points().shape == (2, 1024, 3)
     _, target = ds[0]
     assert target["labels"].tolist() == [1]
     np.testing.assert_array_equal(target["masks"][0].numpy().astype(bool), renders[0].silhouettes[1])
@@ -321,7 +323,7 @@ def _rendered(root, scene_id, im_id):
 def test_generated_folder_round_trips(generated):
     ds = BOPDataset(generated, SPLIT)
     assert ds.image_keys == [(0, 0), (0, 1), (0, 2), (1, 0)]
-    assert ds.symmetric_labels == (1, 2, 3, 4, 5, 6)  # procedural shapes all carry symmetries
+    assert ds.classes.symmetric == (1, 2, 3, 4, 5, 6)  # procedural shapes all carry symmetries
     checked_pixels = 0
     for index, (scene_id, im_id) in enumerate(ds.image_keys):
         frame, target = ds[index]

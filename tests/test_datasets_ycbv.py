@@ -146,7 +146,7 @@ def ycbv_root(tmp_path_factory):
 def test_image_sets_classes_and_models(ycbv_root):
     root, _ = ycbv_root
     train = YCBVideoDataset(root, "train")
-    assert len(train) == 2 and train.classes == CLASSES and len(YCBVideoDataset(root, "keyframe")) == 1
+    assert len(train) == 2 and train.class_names == CLASSES and len(YCBVideoDataset(root, "keyframe")) == 1
     assert len(YCBVideoDataset(root, "syn")) == 1
     assert sorted(train.models) == [1, 2, 3] and train.models.symmetric_ids == ()
     assert YCBVideoDataset(root, "train", symmetric_ids=(3,)).models.symmetric_ids == (3,)
@@ -200,7 +200,7 @@ def test_bad_ycbv_input_names_the_file(ycbv_root, tmp_path):
     renderer = RaycastRenderer(_meshes())
     prefix = tmp_path / "000001"
     _write_frame(prefix, renderer, [2], [np.eye(3)], [[0.0, 0.0, 0.4]], factor_depth=10)
-    ds = YCBVideoDataset(tmp_path, None, models=root / "models", classes=CLASSES)
+    ds = YCBVideoDataset(tmp_path, None, models=root / "models", class_names=CLASSES)
     with pytest.raises(ValueError, match=r"depth in .*000001-depth\.png disagrees.*factor_depth"):
         ds[0]
     meta = scipy.io.loadmat(str(prefix) + "-meta.mat")

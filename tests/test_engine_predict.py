@@ -14,7 +14,8 @@ from torch import nn
 
 from uni6d_tv import encode_rgbd
 from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, load_model, save_checkpoint
-from uni6d_tv.engine.evaluate import DatasetClasses, evaluate
+from uni6d_tv.datasets import DatasetClasses
+from uni6d_tv.engine.evaluate import evaluate
 from uni6d_tv.overlay import (
     BOX_EDGES,
     box_corners,
@@ -223,6 +224,7 @@ class _PoseDataset(torch.utils.data.Dataset):
         g = torch.Generator().manual_seed(0)
         self.models = {5: _ObjectModel("can", torch.rand(30, 3, generator=g) * 0.1, False)}
         self.label_map = {5: 1}
+        self.classes = DatasetClasses.from_models(self.models, self.label_map)
         self.image_keys = [(3, 10), (3, 11)]
         self.samples = []
         for i in range(2):
@@ -300,9 +302,9 @@ def test_evaluate_refuses_models_without_poses_and_empty_data():
     with pytest.raises(ValueError, match="without rotations/translations"):
         evaluate(Detector(dataset), dataset)
     with pytest.raises(ValueError, match="evaluation dataset is empty"):
-        evaluate(_Oracle(dataset), torch.utils.data.Subset(dataset, []), classes=DatasetClasses.of(dataset))
-    with pytest.raises(ValueError, match="no object models"):
-        DatasetClasses.of(torch.utils.data.Subset(dataset, [0]))
+        evaluate(_Oracle(dataset), torch.utils.data.Subset(dataset, []), classes=dataset.classes)
+    with pytest.raises(ValueError, match="Subset has no classes"):
+        evaluate(_Oracle(dataset), torch.utils.data.Subset(dataset, [0]))
 
 
 # --- checkpoints of pretrained-backbone models ----------------------------------------------------

@@ -21,7 +21,6 @@ __all__ = [
     "open_dataset",
     "output_folder",
     "resolve_device",
-    "labels_of",
 ]
 
 DATASET_FORMATS = ("bop", "ycbv")
@@ -206,18 +205,6 @@ def choose_split(root: str, dataset_format: str, *, command: str) -> str:
     chosen = (preferred or splits)[0]
     print(f"uni6d {command}: {path} has no 'test' split; using --split {chosen} (it has {splits})")
     return chosen
-
-
-def labels_of(dataset) -> Dict[str, Any]:
-    """Class names and object ids by label, for checkpoints and outputs."""
-    models = getattr(dataset, "models", None)
-    if models is None:
-        raise ValueError(f"{type(dataset).__name__} has no object models; pose training and evaluation need them")
-    label_map = {int(k): int(v) for k, v in dataset.label_map.items() if k in models}
-    return {
-        "class_names": {label: models[obj_id].name for obj_id, label in label_map.items()},
-        "obj_ids": {label: obj_id for obj_id, label in label_map.items()},
-    }
 
 
 def output_folder(path: str, *, what: str = "output folder") -> Path:

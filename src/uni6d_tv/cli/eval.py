@@ -96,7 +96,8 @@ def run(args: argparse.Namespace) -> int:
 
     from ..metrics import COCO_STAT_NAMES, bop_results_filename, write_bop_coco_results, write_bop_results
     from ..engine.checkpoint import load_model
-    from ..engine.evaluate import DatasetClasses, evaluate, pose_source_table
+    from ..datasets import DatasetClasses
+    from ..engine.evaluate import evaluate, pose_source_table
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
     metric_sets = _metric_sets(args.metrics, args.dataset_format)
@@ -131,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     eval_models, eval_models_name = _evaluation_models(args, dataset)
-    classes = DatasetClasses.of(dataset, models=eval_models)
+    classes = DatasetClasses.from_models(eval_models, dataset.label_map) if eval_models is not None else dataset.classes
     evaluated = dataset
     if args.max_images is not None:
         evaluated = torch.utils.data.Subset(dataset, range(min(args.max_images, len(dataset))))

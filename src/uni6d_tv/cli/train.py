@@ -7,7 +7,7 @@ import os
 from dataclasses import fields
 from typing import Any, Dict
 
-from .common import add_command_parser, add_dataset_arguments, json_object, labels_of, open_dataset, output_folder
+from .common import add_command_parser, add_dataset_arguments, json_object, open_dataset, output_folder
 
 __all__ = ["add_parser", "run", "resume_hint"]
 
@@ -131,9 +131,9 @@ def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
 
 
 def _model_spec(args: argparse.Namespace, dataset):
-    from ..frame import ChannelConfig
-    from ..engine.checkpoint import ModelSpec
+    from ..engine.checkpoint import model_spec_for
     from ..engine.data import spread_frames
+    from ..frame import ChannelConfig
 
     height, width = dataset.get_height_and_width(0)
     channel_kwargs = {"reference_size": (width, height)}
@@ -142,26 +142,17 @@ def _model_spec(args: argparse.Namespace, dataset):
     # the input normalisation, and the RT head's translation scale, from the data's own depths
     frames = spread_frames(dataset, _STATISTICS_FRAMES)
     channels = ChannelConfig.from_frames(frames, getattr(args, "channels", "all"), **channel_kwargs)
-    num_points = getattr(args, "num_points", 500)
-    if getattr(dataset, "models", None) is None:
-        raise ValueError(f"{dataset!r} has no object models: training needs each object's points")
-    label_map = {int(k): int(v) for k, v in dataset.label_map.items() if k in dataset.models}
+    symmetric = None
     if hasattr(args, "symmetric_obj_ids"):
+        label_map = dataset.classes.label_map
         unknown = sorted(set(args.symmetric_obj_ids) - set(label_map))
         if unknown:
             raise ValueError(
                 f"--symmetric-obj-ids {unknown} are not objects of the dataset (it has {sorted(label_map)})"
             )
-        symmetric = sorted(label_map[i] for i in args.symmetric_obj_ids)
-    else:
-        symmetric = sorted(label for obj_id, label in label_map.items() if dataset.models[obj_id].symmetric)
+        symmetric = [label_map[i] for i in args.symmetric_obj_ids]
     weights_backbone = getattr(args, "weights_backbone", "cached")
     kwargs: Dict[str, Any] = {
-        "num_classes": max(label_map.values()) + 1,
-        "channels": channels,
-        "object_points": dataset.models.object_points(label_map, num_points),
-        "num_model_points": num_points,
-        "symmetric_classes": symmetric,
         "weights_backbone": None if str(weights_backbone).lower() == "none" else weights_backbone,
         "min_size": getattr(args, "min_size", min(height, width)),
         "max_size": getattr(args, "max_size", max(height, width)),
@@ -170,11 +161,15 @@ def _model_spec(args: argparse.Namespace, dataset):
         kwargs["trainable_backbone_layers"] = args.trainable_backbone_layers
     if hasattr(args, "model_kwargs"):
         extra = json_object(args.model_kwargs, "--model-kwargs")
-        clashes = sorted(set(extra) & set(kwargs))
+        clashes = sorted(set(extra) & {"num_classes", "channels", "object_points", "num_model_points",
+                                       "symmetric_classes", *kwargs})  # fmt: skip
         if clashes:
             raise ValueError(f"--model-kwargs sets {clashes}, which have their own options")
         kwargs.update(extra)
-    return ModelSpec(getattr(args, "arch", "uni6d_resnet50_fpn"), kwargs)
+    return model_spec_for(
+        dataset, getattr(args, "arch", "uni6d_resnet50_fpn"), channels=channels,
+        num_model_points=getattr(args, "num_points", 500), symmetric_classes=symmetric, **kwargs,
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -246,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
         evaluator=fit_evaluator(batch_size=config.batch_size) if val_dataset is not None else None,
         model_spec=spec,
         metadata={
-            **labels_of(dataset),
+            **dataset.classes.checkpoint_metadata(),
             "dataset": {"root": str(args.data), "split": args.split, "format": args.dataset_format},
         },
         resume=saved is not None,

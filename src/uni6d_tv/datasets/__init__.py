@@ -6,6 +6,7 @@ Every loader returns ``(frame, target)`` samples: ``frame`` an ``encode_rgbd``
 """
 
 from .bop import BOPDataset, read_bop_test_targets
+from .classes import DatasetClasses
 from .depth_fill import DepthHoleFilling, fill_depth_holes
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import (
@@ -27,6 +28,7 @@ __all__ = [
     "BOPDataset",
     "read_bop_test_targets",
     "YCBVideoDataset",
+    "DatasetClasses",
     "ObjectModel",
     "ObjectModelSet",
     "load_bop_models",

@@ -31,6 +31,7 @@ import torch.utils.data
 
 from ..geometry import check_intrinsics
 from .bad_frames import BadFrameSkipper
+from .classes import DatasetClasses
 from .files import read_image, read_image_size, read_json
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import ObjectModelSet, load_bop_models
@@ -330,23 +331,9 @@ class BOPDataset(torch.utils.data.Dataset):
         return [(image.scene_id, image.im_id) for image in self.images]
 
     @property
-    def num_classes(self) -> int:
-        """Largest label + 1 (background included), as torchvision counts classes."""
-        return max(self.label_map.values()) + 1
-
-    @property
-    def class_names(self) -> Dict[int, str]:
-        """Label -> class name."""
-        return {label: self.models[obj_id].name for obj_id, label in self.label_map.items()}
-
-    @property
-    def symmetric_labels(self) -> Tuple[int, ...]:
-        """Labels of the objects evaluated with ADD-S (from ``models_info.json`` symmetries)."""
-        return tuple(sorted(label for obj_id, label in self.label_map.items() if self.models[obj_id].symmetric))
-
-    def object_points(self, num_points: Optional[int] = None):
-        """``[num_classes, P, 3]`` model points by label, for the model's ``object_points``."""
-        return self.models.object_points(self.label_map, num_points)
+    def classes(self) -> DatasetClasses:
+        """The labelled objects' ids, names, symmetric labels, points and diameters, by label."""
+        return DatasetClasses.from_models(self.models, self.label_map)
 
     def _rgb_path(self, image: _Image) -> Path:
         for ext in _RGB_EXTENSIONS:

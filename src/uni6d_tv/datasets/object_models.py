@@ -292,31 +292,18 @@ class ObjectModelSet(Mapping[int, ObjectModel]):
         Args:
             label_map (Mapping[int, int], optional): object id -> class label (1-based, as
                 the dataset's targets); identity by default.
-            num_points (int, optional): points per class; the models' own ``points`` count by
-                default (all must then agree). A deterministic subset is taken otherwise.
+            num_points (int, optional): points per class (see
+                :meth:`DatasetClasses.object_points <uni6d_tv.datasets.DatasetClasses.object_points>`).
 
         Returns:
             Tensor: ``[num_classes, P, 3]`` float32, metres, indexed by label; row 0 is the
             background and stays zero, so ``num_classes = max label + 1`` as torchvision
             counts classes.
         """
+        from .classes import DatasetClasses
+
         label_map = {i: i for i in self._models} if label_map is None else dict(label_map)
-        if not label_map:
-            raise ValueError("object_points needs at least one labelled object")
-        counts = {m.points.shape[0] for m in self._models.values()}
-        if num_points is None:
-            if len(counts) != 1:
-                raise ValueError(f"models have different point counts {sorted(counts)}: pass num_points")
-            num_points = counts.pop()
-        out = torch.zeros(max(label_map.values()) + 1, num_points, 3)
-        for obj_id, label in label_map.items():
-            if label < 1:
-                raise ValueError(f"label_map maps object {obj_id} to label {label}; labels start at 1 (0 is background)")
-            points = self[obj_id].points
-            if points.shape[0] != num_points:
-                points = torch.from_numpy(_subsample(points.numpy(), num_points, seed=obj_id))
-            out[label] = points
-        return out
+        return DatasetClasses.from_models(self, label_map).object_points(num_points)
 
 
 # --- BOP ---------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ import scipy.io
 import torch.utils.data
 
 from .bad_frames import BadFrameSkipper
+from .classes import DatasetClasses
 from .files import path_inside, read_image, read_image_size, require_file
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import YCBV_CLASSES, YCBV_SYMMETRIC_IDS, ObjectModelSet, load_ycbv_models
@@ -102,7 +103,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         models (ObjectModelSet or path, optional): the object models (their diameters feed the
             units check, their meshes the rendering of missing vertmaps); a models folder is
             loaded with :func:`load_ycbv_models`. Default: ``<root>/models`` when it exists.
-        classes (Sequence[str], optional): class names in id order; default
+        class_names (Sequence[str], optional): class names in id order; default
             ``<root>/image_sets/classes.txt``, ``<root>/classes.txt`` or the 21 YCB-Video names.
         symmetric_ids (Sequence[int]): class ids evaluated with ADD-S when ``models`` is loaded
             from a folder; YCB-Video's (PoseCNN) set by default.
@@ -127,7 +128,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         image_set: Optional[str] = "train",
         *,
         models: Union[ObjectModelSet, str, Path, None] = None,
-        classes: Optional[Sequence[str]] = None,
+        class_names: Optional[Sequence[str]] = None,
         symmetric_ids: Sequence[int] = YCBV_SYMMETRIC_IDS,
         transforms: Optional[Callable[[Any, Dict[str, Any]], Tuple[Any, Dict[str, Any]]]] = None,
         depth_fill: Optional[Callable[[np.ndarray], np.ndarray]] = None,
@@ -141,13 +142,14 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         self.depth_fill = depth_fill
         self.min_visible_pixels = int(min_visible_pixels)
         self.check_units = check_units
-        self.classes = tuple(classes) if classes is not None else self._find_classes()
+        #: class names in id order (class id = position + 1)
+        self.class_names: Tuple[str, ...] = tuple(class_names) if class_names is not None else self._find_classes()
         self.frames = self._list_frames()
         self._skipper = BadFrameSkipper(len(self.frames)) if skip_bad_frames else None
         if isinstance(models, (str, Path)):
-            models = load_ycbv_models(Path(models), classes=self.classes, symmetric_ids=symmetric_ids)
+            models = load_ycbv_models(Path(models), classes=self.class_names, symmetric_ids=symmetric_ids)
         elif models is None and (self.root / "models").is_dir():
-            models = load_ycbv_models(self.root / "models", classes=self.classes, symmetric_ids=symmetric_ids)
+            models = load_ycbv_models(self.root / "models", classes=self.class_names, symmetric_ids=symmetric_ids)
         self.models: Optional[ObjectModelSet] = models
         meshes = models.meshes() if models is not None else {}
         self._coords_renderer = ObjectCoordinateRenderer(meshes) if meshes else None
@@ -191,8 +193,22 @@ class YCBVideoDataset(torch.utils.data.Dataset):
 
     @property
     def label_map(self) -> Dict[int, int]:
-        """Class id -> label: the identity over ``classes`` (labels are YCB-Video class ids)."""
-        return {i: i for i in range(1, len(self.classes) + 1)}
+        """Class id -> label: the identity over ``class_names`` (labels are YCB-Video class ids)."""
+        return {i: i for i in range(1, len(self.class_names) + 1)}
+
+    @property
+    def classes(self) -> DatasetClasses:
+        """The classes' ids, names, symmetric labels, points and diameters, by label.
+
+        Raises:
+            ValueError: the dataset has no object models (pass ``models=``).
+        """
+        if self.models is None:
+            raise ValueError(
+                f"{self!r} has no object models: pose training and evaluation need each object's points; "
+                "pass models=<YCB-Video models folder>"
+            )
+        return DatasetClasses.from_models(self.models, self.label_map)
 
     # --- samples ----------------------------------------------------------------------------
     @property
@@ -220,9 +236,9 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         depth = raw_depth.astype(np.float32) / meta["factor_depth"]
 
         cls_indexes = meta["cls_indexes"]
-        unknown = [int(c) for c in cls_indexes if not 1 <= c <= len(self.classes)]
+        unknown = [int(c) for c in cls_indexes if not 1 <= c <= len(self.class_names)]
         if unknown:
-            raise ValueError(f"YCB-Video meta file {meta_path} has class ids {unknown} outside 1..{len(self.classes)}")
+            raise ValueError(f"YCB-Video meta file {meta_path} has class ids {unknown} outside 1..{len(self.class_names)}")
         rotations = meta["poses"][:, :3, :].transpose(2, 0, 1)
         translations = meta["poses"][:, 3, :].T
         masks = label[None] == cls_indexes[:, None, None]

@@ -26,9 +26,8 @@ from typing import Dict, List, Optional, Sequence
 import torch
 
 from ..datasets import BOPDataset
-from ..engine import ModelSpec, TrainConfig, fit
-from ..engine.checkpoint import check_writable_dir
-from ..engine.evaluate import DatasetClasses
+from ..engine import TrainConfig, fit
+from ..engine.checkpoint import check_writable_dir, model_spec_for
 from ..frame import ChannelConfig
 from ..synth.generate import generate_dataset
 from ..synth.objects import procedural_objects, ycb_objects
@@ -201,39 +200,37 @@ def run_demo(
         progress=progress,
     )
     label_map = {obj.obj_id: label for label, obj in enumerate(objects, start=1)}
-    class_names = {label: obj.name for label, obj in enumerate(objects, start=1)}
     test_scenes = range(_TEST_SCENE, _TEST_SCENE + math.ceil(settings.num_test / settings.num_train))
     train_set = BOPDataset(paths["dataset"], _SPLIT, scene_ids=[_TRAIN_SCENE], label_map=label_map)
     test_set = BOPDataset(paths["dataset"], _SPLIT, scene_ids=test_scenes, label_map=label_map)
     train_data = InMemoryDataset(train_set, workers=workers)
     test_data = InMemoryDataset(test_set, workers=workers)
+    # the synthetic models_info.json names no object: the classes take the objects' own names
+    class_names = {label: obj.name for label, obj in enumerate(objects, start=1)}
+    classes = replace(train_set.classes, names=class_names)
     seconds["data"] = time.perf_counter() - started
 
     # 2. model and training
     width, height = settings.image_size
     channels = ChannelConfig.from_frames((frame for frame, _ in train_data.samples), reference_size=(width, height))
-    spec = ModelSpec(
+    spec = model_spec_for(
+        train_set,
         "uni6d_resnet18_fpn",
-        {
-            "num_classes": len(objects) + 1,
-            "channels": channels,
-            "object_points": train_set.object_points(settings.num_model_points),
-            "num_model_points": settings.num_model_points,
-            "symmetric_classes": list(train_set.symmetric_labels),
-            "weights_backbone": None,
-            "min_size": height,
-            "max_size": width,
-            "rpn_pre_nms_top_n_train": settings.rpn_pre_nms_top_n[0],
-            "rpn_pre_nms_top_n_test": settings.rpn_pre_nms_top_n[1],
-            "rpn_post_nms_top_n_train": settings.rpn_post_nms_top_n[0],
-            "rpn_post_nms_top_n_test": settings.rpn_post_nms_top_n[1],
-            "rpn_batch_size_per_image": settings.rpn_batch_size_per_image,
-            "box_batch_size_per_image": settings.box_batch_size_per_image,
-            "representation_size": settings.representation_size,
-            "mask_head_layers": list(settings.mask_head_layers),
-            "rotation_representation": settings.rotation_representation,
-            "box_detections_per_img": 2 * len(objects),
-        },
+        channels=channels,
+        num_model_points=settings.num_model_points,
+        weights_backbone=None,
+        min_size=height,
+        max_size=width,
+        rpn_pre_nms_top_n_train=settings.rpn_pre_nms_top_n[0],
+        rpn_pre_nms_top_n_test=settings.rpn_pre_nms_top_n[1],
+        rpn_post_nms_top_n_train=settings.rpn_post_nms_top_n[0],
+        rpn_post_nms_top_n_test=settings.rpn_post_nms_top_n[1],
+        rpn_batch_size_per_image=settings.rpn_batch_size_per_image,
+        box_batch_size_per_image=settings.box_batch_size_per_image,
+        representation_size=settings.representation_size,
+        mask_head_layers=list(settings.mask_head_layers),
+        rotation_representation=settings.rotation_representation,
+        box_detections_per_img=2 * len(objects),
     )
     config = TrainConfig(
         epochs=settings.epochs,
@@ -261,7 +258,7 @@ def run_demo(
         config,
         out_dir=out_dir / _TRAIN,
         model_spec=spec,
-        metadata={"class_names": class_names, "obj_ids": {v: k for k, v in label_map.items()}},
+        metadata=classes.checkpoint_metadata(),
     )
     seconds["train"] = time.perf_counter() - phase
     if pose_source is not None:
@@ -271,8 +268,8 @@ def run_demo(
     _log(f"[3/4] evaluating on {len(test_data)} held-out images", progress)
     phase = time.perf_counter()
     baseline = MeanPoseBaseline.fit(target for _, target in train_data.samples)
-    classes = replace(DatasetClasses.of(test_set), names=class_names)
-    scores = score_demo(model, test_data, classes, baseline, settings, test_set=test_set, device=device, seed=seed)
+    test_classes = replace(test_set.classes, names=class_names)
+    scores = score_demo(model, test_data, test_classes, baseline, settings, test_set=test_set, device=device, seed=seed)
     seconds["eval"] = time.perf_counter() - phase
 
     # 4. outputs

@@ -9,12 +9,12 @@ dataset with :mod:`uni6d_tv.metrics`; :func:`predict` and
 
 Example::
 
+    from uni6d_tv import ChannelConfig
     from uni6d_tv.datasets import BOPDataset
-    from uni6d_tv.engine import ModelSpec, TrainConfig, fit, evaluate
+    from uni6d_tv.engine import TrainConfig, fit, evaluate, model_spec_for
 
     data = BOPDataset("data/synth", "train_synt")
-    spec = ModelSpec("uni6d_resnet18_fpn", {"num_classes": data.num_classes,
-                     "object_points": data.object_points(500), "symmetric_classes": data.symmetric_labels})
+    spec = model_spec_for(data, "uni6d_resnet18_fpn", channels=ChannelConfig(), num_model_points=500)
     model = spec.build()
     fit(model, data, TrainConfig(epochs=40), out_dir="runs/r18", model_spec=spec)
     print(evaluate(model, BOPDataset("data/synth", "test")).report)
@@ -35,11 +35,12 @@ if TYPE_CHECKING:
         check_writable_dir,
         load_checkpoint,
         load_model,
+        model_spec_for,
         save_checkpoint,
     )
     from .config import TrainConfig
     from .data import GroupedBatchSampler, SeededDataset, collate_fn
-    from .evaluate import DatasetClasses, EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
+    from .evaluate import EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
     from .schedule import build_lr_scheduler, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
@@ -52,6 +53,7 @@ __all__ = [
     "CHECKPOINT_NAME",
     "LOG_NAME",
     "ModelSpec",
+    "model_spec_for",
     "CHECKPOINT_FORMAT",
     "build_model",
     "load_model",
@@ -65,7 +67,6 @@ __all__ = [
     "rt_weight_at",
     "evaluate",
     "fit_evaluator",
-    "DatasetClasses",
     "EvaluationResult",
     "predictions",
     "PredictedBatch",

@@ -33,7 +33,7 @@ import random
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
@@ -45,6 +45,7 @@ from ..frame import ChannelConfig
 __all__ = [
     "CHECKPOINT_FORMAT",
     "ModelSpec",
+    "model_spec_for",
     "save_checkpoint",
     "load_checkpoint",
     "build_model",
@@ -142,6 +143,46 @@ class ModelSpec:
             if key not in mine or key not in theirs or not _same(mine[key], theirs[key]):
                 out.append(f"{key}: {_summary(mine.get(key))} != {_summary(theirs.get(key))}")
         return out
+
+
+def model_spec_for(
+    dataset: Any,
+    arch: str,
+    *,
+    channels: Any,
+    num_model_points: Optional[int] = None,
+    symmetric_classes: Optional[Sequence[int]] = None,
+    **kwargs: Any,
+) -> ModelSpec:
+    """The spec of a pose model for a dataset's classes (``dataset.classes``, a ``DatasetClasses``).
+
+    It sets ``num_classes``, ``object_points`` and ``symmetric_classes`` from the classes, so
+    ``uni6d train``, the demo and the ablation build their models the same way.
+
+    Args:
+        dataset (BOPDataset or YCBVideoDataset): the training dataset.
+        arch (str): builder name, e.g. ``"uni6d_resnet18_fpn"``.
+        channels (ChannelConfig): the network input's channels and normalisation.
+        num_model_points (int, optional): model points per class in the spec (and in
+            ``loss_rt``); default the models' own count, and the builder's ``num_model_points``.
+        symmetric_classes (sequence of int, optional): labels trained with ADD-S; default the
+            dataset's symmetric labels.
+        **kwargs: more builder arguments.
+
+    Returns:
+        ModelSpec: ``arch`` with the kwargs.
+    """
+    classes = dataset.classes
+    symmetric = classes.symmetric if symmetric_classes is None else symmetric_classes
+    spec_kwargs: Dict[str, Any] = {
+        "num_classes": classes.num_classes,
+        "channels": channels,
+        "object_points": classes.object_points(num_model_points),
+    }
+    if num_model_points is not None:
+        spec_kwargs["num_model_points"] = num_model_points
+    spec_kwargs["symmetric_classes"] = sorted(int(label) for label in symmetric)
+    return ModelSpec(arch, {**spec_kwargs, **kwargs})
 
 
 def _summary(value: Any) -> str:

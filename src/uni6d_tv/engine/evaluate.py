@@ -19,11 +19,11 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
+from ..datasets.classes import DatasetClasses
 from .data import collate_fn
 from .device import synchronize
 
 __all__ = [
-    "DatasetClasses",
     "EvaluationResult",
     "PoseSourceComparison",
     "PoseSourceRow",
@@ -35,53 +35,6 @@ __all__ = [
     "predictions",
     "time_pose_sources",
 ]
-
-
-@dataclass
-class DatasetClasses:
-    """What the metrics need to know about a dataset's classes, indexed by label.
-
-    Attributes:
-        eval_points (dict[int, Tensor]): ``[Q, 3]`` evaluation points per label (metres).
-        symmetric (tuple[int, ...]): labels scored with ADD-S.
-        diameters (dict[int, float]): object diameters per label (metres).
-        names (dict[int, str]): class names per label.
-        obj_ids (dict[int, int]): the dataset's object id of each label (BOP ``obj_id``).
-    """
-
-    eval_points: Dict[int, Tensor]
-    symmetric: Tuple[int, ...]
-    diameters: Dict[int, float]
-    names: Dict[int, str]
-    obj_ids: Dict[int, int]
-
-    @classmethod
-    def of(cls, dataset: Dataset, *, models: Optional[Mapping[int, Any]] = None) -> "DatasetClasses":
-        """Read them from a ``BOPDataset`` / ``YCBVideoDataset`` (its ``models`` and ``label_map``).
-
-        Args:
-            dataset (Dataset): the dataset.
-            models (Mapping[int, ObjectModel], optional): evaluate on these models instead of
-                the dataset's (e.g. BOP's ``models_eval``), keyed by the same object ids.
-
-        Raises:
-            ValueError: if the dataset has no object models.
-        """
-        models = models if models is not None else getattr(dataset, "models", None)
-        label_map = getattr(dataset, "label_map", None)
-        if models is None or label_map is None:
-            raise ValueError(
-                f"{type(dataset).__name__} has no object models (models / label_map): pose metrics need "
-                "each object's points; give the dataset its models folder"
-            )
-        labelled = {int(label): int(obj_id) for obj_id, label in label_map.items() if obj_id in models}
-        return cls(
-            eval_points={label: models[obj_id].eval_points for label, obj_id in labelled.items()},
-            symmetric=tuple(sorted(label for label, obj_id in labelled.items() if models[obj_id].symmetric)),
-            diameters={label: float(models[obj_id].diameter) for label, obj_id in labelled.items()},
-            names={label: models[obj_id].name for label, obj_id in labelled.items()},
-            obj_ids=labelled,
-        )
 
 
 @dataclass
@@ -379,7 +332,8 @@ def evaluate(
         model (nn.Module): a Uni6D model (eval outputs with ``rotations`` and ``translations``).
         dataset (Dataset): yields ``(frame, target)``; targets need ``image_id``.
         device (torch.device or str): where the model runs.
-        classes (DatasetClasses, optional): default the dataset's ``classes``.
+        classes (DatasetClasses, optional): default the dataset's ``classes``
+            (:attr:`BOPDataset.classes <uni6d_tv.datasets.BOPDataset.classes>`).
         batch_size (int): images per forward pass.
         workers (int): DataLoader workers.
         score_threshold (float): detections below this score are ignored by the pose metrics.
@@ -405,7 +359,7 @@ def evaluate(
 
     if len(dataset) == 0:
         raise ValueError("the evaluation dataset is empty: expected at least one (frame, target) sample")
-    classes = classes if classes is not None else DatasetClasses.of(dataset)
+    classes = classes if classes is not None else _classes_of(dataset)
     image_keys = image_keys if image_keys is not None else getattr(dataset, "image_keys", None)
     poses = pose_evaluator(classes, score_threshold=score_threshold)
     coco = CocoEvaluator(iou_types=("bbox", "segm"))
@@ -454,6 +408,16 @@ def evaluate(
     return EvaluationResult(
         poses.compute(), coco.compute(), bop_results, seconds / max(images_done, 1), bop_coco_results, rows
     )
+
+
+def _classes_of(dataset: Dataset) -> DatasetClasses:
+    """``dataset.classes`` (``BOPDataset``, ``YCBVideoDataset``), or a ValueError saying what to pass."""
+    if not hasattr(dataset, "classes"):
+        raise ValueError(
+            f"{type(dataset).__name__} has no classes (a DatasetClasses, as BOPDataset.classes): pose metrics need "
+            "each object's points; pass classes=<the wrapped dataset>.classes"
+        )
+    return dataset.classes
 
 
 def fit_evaluator(classes: Optional[DatasetClasses] = None, **kwargs: Any):
