@@ -13,6 +13,7 @@ writes checkpoints and logs.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -120,10 +121,6 @@ def _reduce_losses(loss_dict: Mapping[str, Tensor], ctx: DistributedContext) -> 
     out = dict(zip(names, values.tolist()))
     out["loss"] = float(sum(out.values()))
     return out
-
-
-def _unwrap(model: nn.Module) -> nn.Module:
-    return model.module if isinstance(model, nn.parallel.DistributedDataParallel) else model
 
 
 # --- one epoch -------------------------------------------------------------------------------
@@ -347,9 +344,11 @@ def fit(
     ctx = DistributedContext.from_env(device.type)
     try:
         with run_lock(out_dir) if ctx.is_main else contextlib.nullcontext():
-            return _fit(
-                model, train_dataset, config, out_dir, val_dataset, evaluator, model_spec, metadata, ckpt, device, ctx
-            )
+            trainer = _Trainer(
+                model, train_dataset, config, out_dir, model_spec=model_spec, metadata=metadata, ckpt=ckpt,
+                device=device, ctx=ctx,
+            )  # fmt: skip
+            return trainer.run(val_dataset, evaluator)
     finally:
         ctx.close()
 
@@ -378,165 +377,196 @@ def _resume_checkpoint(
     return ckpt
 
 
-def _fit(
-    model, train_dataset, config, out_dir, val_dataset, evaluator, model_spec, metadata, ckpt, device, ctx
-) -> FitResult:
-    stored_metadata = to_storable(dict(metadata or {}))
-    if ctx.is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        config.save(out_dir / "config.json")
-        for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # left by a run killed while saving
-            stale.unlink()
-    log = _JsonLog(out_dir / LOG_NAME, ctx.is_main)
-    if ckpt is not None:
-        log.drop_after(ckpt["global_step"])
-    ckpt_path = out_dir / CHECKPOINT_NAME
+class _Trainer:
+    """One run of :func:`fit`: the model and its optimiser, scheduler and scaler, the run's
+    counters, and the steps of an epoch (train, log, checkpoint, evaluate).
 
-    if ckpt is None:
-        torch.manual_seed(config.seed)
-    model.to(device)
-    base_model = model
-    if ctx.distributed:
-        model = nn.parallel.DistributedDataParallel(
-            model,
-            device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=config.find_unused_parameters,
+    Built from a resume checkpoint ``ckpt``, it continues where that run stopped.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        train_dataset: Dataset,
+        config: TrainConfig,
+        out_dir: Path,
+        *,
+        model_spec: Optional[ModelSpec],
+        metadata: Optional[Mapping[str, Any]],
+        ckpt: Optional[Dict[str, Any]],
+        device: torch.device,
+        ctx: DistributedContext,
+    ):
+        self.config, self.model_spec, self.device, self.ctx = config, model_spec, device, ctx
+        self.stored_metadata = to_storable(dict(metadata or {}))
+        if ctx.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            config.save(out_dir / "config.json")
+            for stale in out_dir.glob(f".{CHECKPOINT_NAME}.*.tmp"):  # left by a run killed while saving
+                stale.unlink()
+        self.log = _JsonLog(out_dir / LOG_NAME, ctx.is_main)
+        if ckpt is not None:
+            self.log.drop_after(ckpt["global_step"])
+        self.ckpt_path = out_dir / CHECKPOINT_NAME
+
+        if ckpt is None:
+            torch.manual_seed(config.seed)
+        model.to(device)
+        self.base_model = model
+        self.model = model
+        if ctx.distributed:
+            self.model = nn.parallel.DistributedDataParallel(
+                model,
+                device_ids=[device.index] if device.type == "cuda" else None,
+                find_unused_parameters=config.find_unused_parameters,
+            )
+        params = [p for p in model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
+        self.seeded = SeededDataset(train_dataset, config.seed)
+        self.group_ids = (
+            aspect_ratio_groups(train_dataset, config.aspect_ratio_group_factor)
+            if config.aspect_ratio_group_factor >= 0
+            else None
         )
-    params = [p for p in base_model.parameters() if p.requires_grad]
-    optimizer = torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
-    seeded = SeededDataset(train_dataset, config.seed)
-    group_ids = (
-        aspect_ratio_groups(train_dataset, config.aspect_ratio_group_factor)
-        if config.aspect_ratio_group_factor >= 0
-        else None
-    )
+        self.iters_per_epoch = len(self.loader(0, 0))
+        self.lr_scheduler = build_lr_scheduler(self.optimizer, config, self.iters_per_epoch)
+        self.scaler = torch.amp.GradScaler(device.type, enabled=config.amp and device.type == "cuda")
 
-    def loader_for(epoch: int, skip: int):
+        self.start_epoch, self.start_iter, self.global_step = 0, 0, 0
+        # running loss sums of the epoch in progress, checkpointed so a resumed epoch's means
+        # cover the iterations done before the interruption too
+        self.epoch_sums: Dict[str, float] = {}
+        if ckpt is not None:
+            load_state(model, ckpt["model"], source=str(self.ckpt_path), arch=model_spec.arch if model_spec else None)
+            self.optimizer.load_state_dict(ckpt["optimizer"])
+            self.lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
+            self.scaler.load_state_dict(ckpt["scaler"])
+            self.start_epoch, self.start_iter, self.global_step = ckpt["epoch"], ckpt["iteration"], ckpt["global_step"]
+            set_rng_state(ckpt["rng"])
+            self.epoch_sums = dict(ckpt.get("epoch_loss_sums", {}))
+        # the global step the checkpoint file holds, for the message of a diverging loss
+        self.saved_step: Optional[int] = ckpt["global_step"] if ckpt is not None else None
+
+    def loader(self, epoch: int, skip: int):
+        """Epoch ``epoch``'s training batches, the first ``skip`` left out (a resumed epoch)."""
+        config = self.config
         return build_train_loader(
-            seeded,
+            self.seeded,
             batch_size=config.batch_size,
             workers=config.workers,
             seed=config.seed,
             epoch=epoch,
-            num_replicas=ctx.world_size,
-            rank=ctx.rank,
-            group_ids=group_ids,
+            num_replicas=self.ctx.world_size,
+            rank=self.ctx.rank,
+            group_ids=self.group_ids,
             skip_batches=skip,
         )
 
-    iters_per_epoch = len(loader_for(0, 0))
-    lr_scheduler = build_lr_scheduler(optimizer, config, iters_per_epoch)
-    scaler = torch.amp.GradScaler(device.type, enabled=config.amp and device.type == "cuda")
-
-    start_epoch, start_iter, global_step = 0, 0, 0
-    # running loss sums of the epoch in progress, checkpointed so a resumed epoch's means
-    # cover the iterations done before the interruption too
-    epoch_sums: Dict[str, float] = {}
-    if ckpt is not None:
-        load_state(base_model, ckpt["model"], source=str(ckpt_path), arch=model_spec.arch if model_spec else None)
-        optimizer.load_state_dict(ckpt["optimizer"])
-        lr_scheduler.load_state_dict(ckpt["lr_scheduler"])
-        scaler.load_state_dict(ckpt["scaler"])
-        start_epoch, start_iter, global_step = ckpt["epoch"], ckpt["iteration"], ckpt["global_step"]
-        set_rng_state(ckpt["rng"])
-        epoch_sums = dict(ckpt.get("epoch_loss_sums", {}))
-
-    saved_step = ckpt["global_step"] if ckpt is not None else None
-
-    def write_checkpoint(epoch: int, iteration: int) -> None:
-        nonlocal saved_step
-        saved_step = global_step
-        if iteration == iters_per_epoch:
+    def write_checkpoint(self, epoch: int, iteration: int) -> None:
+        """Save the state after ``iteration`` of ``epoch`` (an epoch's last: the next epoch's start)."""
+        self.saved_step = self.global_step
+        if iteration == self.iters_per_epoch:
             epoch, iteration = epoch + 1, 0
-        if ctx.is_main:
+        if self.ctx.is_main:
             save_checkpoint(
                 {
                     "format": CHECKPOINT_FORMAT,
-                    "model_spec": model_spec.to_dict() if model_spec is not None else None,
-                    "metadata": stored_metadata,
-                    "model": base_model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "lr_scheduler": lr_scheduler.state_dict(),
-                    "scaler": scaler.state_dict(),
+                    "model_spec": self.model_spec.to_dict() if self.model_spec is not None else None,
+                    "metadata": self.stored_metadata,
+                    "model": self.base_model.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
+                    "lr_scheduler": self.lr_scheduler.state_dict(),
+                    "scaler": self.scaler.state_dict(),
                     "epoch": epoch,
                     "iteration": iteration,
-                    "global_step": global_step,
-                    "epoch_loss_sums": dict(epoch_sums) if iteration else {},
-                    "config": config.to_dict(),
+                    "global_step": self.global_step,
+                    "epoch_loss_sums": dict(self.epoch_sums) if iteration else {},
+                    "config": self.config.to_dict(),
                     "rng": rng_state(),
                 },
-                ckpt_path,
+                self.ckpt_path,
             )
 
-    history: List[Dict[str, Any]] = []
-    stopped_early = False
-    epochs_done = start_epoch
-    for epoch in range(start_epoch, config.epochs):
-        if config.max_iters is not None and global_step >= config.max_iters:
-            stopped_early = True
-            break
-        rt_weight = rt_weight_at(epoch, config)
-        if hasattr(base_model, "set_loss_weights"):
-            base_model.set_loss_weights(rt=rt_weight)
-        skip = start_iter if epoch == start_epoch else 0
-        if not skip:
-            epoch_sums = {}
-        started = time.perf_counter()
+    def after_iteration(self, epoch: int, iteration: int, losses: Dict[str, float]) -> bool:
+        """Count, log and checkpoint one training step; whether ``max_iters`` stops the run."""
+        config = self.config
+        self.global_step += 1
+        for k, v in losses.items():
+            self.epoch_sums[k] = self.epoch_sums.get(k, 0.0) + v
+        if iteration % config.log_every_iters == 0:
+            self.log.write(
+                {"type": "iter", "epoch": epoch, "iter": iteration, "step": self.global_step,
+                 "lr": self.lr_scheduler.get_last_lr()[0], **losses}
+            )  # fmt: skip
+        stop = config.max_iters is not None and self.global_step >= config.max_iters
+        periodic = config.checkpoint_every_iters and iteration % config.checkpoint_every_iters == 0
+        if (stop or periodic) and iteration < self.iters_per_epoch:
+            self.write_checkpoint(epoch, iteration)
+        return stop
 
-        def after_iteration(iteration: int, losses: Dict[str, float], epoch=epoch) -> bool:
-            nonlocal global_step
-            global_step += 1
-            for k, v in losses.items():
-                epoch_sums[k] = epoch_sums.get(k, 0.0) + v
-            if iteration % config.log_every_iters == 0:
-                log.write(
-                    {"type": "iter", "epoch": epoch, "iter": iteration, "step": global_step,
-                     "lr": lr_scheduler.get_last_lr()[0], **losses}
-                )  # fmt: skip
-            stop = config.max_iters is not None and global_step >= config.max_iters
-            periodic = config.checkpoint_every_iters and iteration % config.checkpoint_every_iters == 0
-            if (stop or periodic) and iteration < iters_per_epoch:
-                write_checkpoint(epoch, iteration)
-            return stop
+    def train_epoch(self, epoch: int, skip: int) -> Dict[str, float]:
+        """:func:`train_one_epoch` over epoch ``epoch`` from batch ``skip``; its loss means.
 
+        Raises:
+            FloatingPointError: a non-finite loss, saying which checkpoint holds the last good state.
+        """
         try:
-            means = train_one_epoch(
-                model,
-                optimizer,
-                loader_for(epoch, skip),
-                device,
-                lr_scheduler=lr_scheduler,
-                scaler=scaler,
-                grad_clip_norm=config.grad_clip_norm,
+            return train_one_epoch(
+                self.model,
+                self.optimizer,
+                self.loader(epoch, skip),
+                self.device,
+                lr_scheduler=self.lr_scheduler,
+                scaler=self.scaler,
+                grad_clip_norm=self.config.grad_clip_norm,
                 start_iter=skip,
-                iteration_hook=after_iteration,
-                progress=config.progress and ctx.is_main,
-                description=f"epoch {epoch + 1}/{config.epochs}",
-                distributed=ctx,
+                iteration_hook=functools.partial(self.after_iteration, epoch),
+                progress=self.config.progress and self.ctx.is_main,
+                description=f"epoch {epoch + 1}/{self.config.epochs}",
+                distributed=self.ctx,
             )
         except FloatingPointError as exc:
             state = (
-                f"{ckpt_path} holds the state after step {saved_step}"
-                if saved_step is not None
+                f"{self.ckpt_path} holds the state after step {self.saved_step}"
+                if self.saved_step is not None
                 else "no checkpoint was written in this run"
             )
             raise FloatingPointError(f"{exc}; {state}") from None
-        if skip + means["iterations"] < iters_per_epoch:
-            stopped_early = True
-            break
-        epochs_done = epoch + 1
-        write_checkpoint(epoch, iters_per_epoch)
-        record = {"type": "epoch", "epoch": epoch, "step": global_step, "rt_weight": rt_weight,
-                  "lr": lr_scheduler.get_last_lr()[0], "time_s": time.perf_counter() - started,
-                  **{k: v / iters_per_epoch for k, v in epoch_sums.items()}}  # fmt: skip
-        if _evaluation_due(config, epoch) and val_dataset is not None:
-            metrics = _evaluate(base_model, val_dataset, evaluator, device, ctx)
-            if metrics is not None:
-                log.write({"type": "eval", "epoch": epoch, "step": global_step, **metrics})
-                record["eval"] = dict(metrics)
-        log.write(record)
-        history.append(record)
-    return FitResult(ckpt_path, epochs_done, global_step, stopped_early, history)
+
+    def run(self, val_dataset: Optional[Dataset], evaluator: Optional[Evaluator]) -> FitResult:
+        """Train the remaining epochs, evaluating ``val_dataset`` when due."""
+        config = self.config
+        history: List[Dict[str, Any]] = []
+        stopped_early = False
+        epochs_done = self.start_epoch
+        for epoch in range(self.start_epoch, config.epochs):
+            if config.max_iters is not None and self.global_step >= config.max_iters:
+                stopped_early = True
+                break
+            rt_weight = rt_weight_at(epoch, config)
+            if hasattr(self.base_model, "set_loss_weights"):
+                self.base_model.set_loss_weights(rt=rt_weight)
+            skip = self.start_iter if epoch == self.start_epoch else 0
+            if not skip:
+                self.epoch_sums = {}
+            started = time.perf_counter()
+            means = self.train_epoch(epoch, skip)
+            if skip + means["iterations"] < self.iters_per_epoch:
+                stopped_early = True
+                break
+            epochs_done = epoch + 1
+            self.write_checkpoint(epoch, self.iters_per_epoch)
+            record = {"type": "epoch", "epoch": epoch, "step": self.global_step, "rt_weight": rt_weight,
+                      "lr": self.lr_scheduler.get_last_lr()[0], "time_s": time.perf_counter() - started,
+                      **{k: v / self.iters_per_epoch for k, v in self.epoch_sums.items()}}  # fmt: skip
+            if _evaluation_due(config, epoch) and val_dataset is not None:
+                metrics = _evaluate(self.base_model, val_dataset, evaluator, self.device, self.ctx)
+                if metrics is not None:
+                    self.log.write({"type": "eval", "epoch": epoch, "step": self.global_step, **metrics})
+                    record["eval"] = dict(metrics)
+            self.log.write(record)
+            history.append(record)
+        return FitResult(self.ckpt_path, epochs_done, self.global_step, stopped_early, history)
 
 
 def _evaluation_due(config: TrainConfig, epoch: int) -> bool:
