@@ -17,7 +17,7 @@ import math
 import numbers
 import warnings
 from dataclasses import asdict, dataclass
-from typing import Any, Dict, Iterable, Optional, Tuple
+from typing import Any, Callable, Dict, Iterable, NamedTuple, Optional, Tuple
 
 import numpy as np
 import torch
@@ -205,44 +205,30 @@ class ChannelConfig:
         flags = (self.uv, self.xy, self.pe_dim > 0, self.normals)
         return "+".join(["rgbd"] + [p for p, on in zip(self._SPEC_PARTS, flags) if on])
 
-    # --- the layout --------------------------------------------------------------------------
+    # --- the layout: the groups of _CHANNEL_GROUPS this config turns on ---------------------
+    def _groups(self) -> Tuple["_ChannelGroup", ...]:
+        return tuple(group for group in _CHANNEL_GROUPS if group.enabled(self))
+
     @property
     def names(self) -> Tuple[str, ...]:
-        names = ["red", "green", "blue", "depth"]
-        if self.uv:
-            names += ["u", "v"]
-        if self.xy:
-            names += ["x", "y"]
-        for coord in ("u", "v"):
-            for i in range(self.pe_dim // 4):
-                names += [f"pe_{coord}_sin{i}", f"pe_{coord}_cos{i}"]
-        if self.normals:
-            names += ["normal_x", "normal_y", "normal_z"]
-        return tuple(names)
+        return tuple(name for group in self._groups() for name in group.names(self))
 
     @property
     def num_channels(self) -> int:
         return len(self.names)
 
-    def _uv_stats(self):
+    def uv_statistics(self) -> Tuple[Tuple[float, float], Tuple[float, float]]:
+        """``((u_mean, v_mean), (u_std, v_std))`` of a uniform spread over ``reference_size`` pixels."""
         width, height = self.reference_size
         return ((width - 1) / 2, (height - 1) / 2), (width / math.sqrt(12), height / math.sqrt(12))
 
     @property
     def image_mean(self) -> Tuple[float, ...]:
-        (u_mean, v_mean), _ = self._uv_stats()
-        mean = list(IMAGENET_MEAN) + [self.depth_mean]
-        mean += [u_mean, v_mean] * self.uv + [0.0, 0.0] * self.xy
-        mean += [0.0] * (self.pe_dim + 3 * self.normals)
-        return tuple(mean)
+        return tuple(value for group in self._groups() for value in group.mean(self))
 
     @property
     def image_std(self) -> Tuple[float, ...]:
-        _, (u_std, v_std) = self._uv_stats()
-        std = list(IMAGENET_STD) + [self.depth_std]
-        std += [u_std, v_std] * self.uv + [self.xy_std, self.xy_std] * self.xy
-        std += [1.0] * (self.pe_dim + 3 * self.normals)
-        return tuple(std)
+        return tuple(value for group in self._groups() for value in group.std(self))
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
@@ -253,6 +239,83 @@ class ChannelConfig:
 
     def describe(self) -> str:
         return f"{self.num_channels} channels ({self.spec}): {', '.join(self.names)}"
+
+
+class _ChannelGroup(NamedTuple):
+    """One group of network-input channels: when it is on, its channel names, its
+    normalisation and how it is produced from the frame."""
+
+    enabled: Callable[[ChannelConfig], bool]
+    names: Callable[[ChannelConfig], Tuple[str, ...]]
+    mean: Callable[[ChannelConfig], Tuple[float, ...]]
+    std: Callable[[ChannelConfig], Tuple[float, ...]]
+    # (frames [..., 8, H, W], config) -> the group's channels [..., n, H, W], unnormalised
+    produce: Callable[[Tensor, ChannelConfig], Tensor]
+
+
+def _pe_names(config: ChannelConfig) -> Tuple[str, ...]:
+    return tuple(
+        name
+        for coord in ("u", "v")
+        for i in range(config.pe_dim // 4)
+        for name in (f"pe_{coord}_sin{i}", f"pe_{coord}_cos{i}")
+    )
+
+
+def _pe(frames: Tensor, config: ChannelConfig) -> Tensor:
+    u, v = frames[..., FRAME_LAYOUT.uv, :, :].unbind(-3)
+    return sinusoidal_position_encoding(u, v, config.pe_dim)
+
+
+_DEPTH = slice(FRAME_LAYOUT.depth, FRAME_LAYOUT.depth + 1)
+
+#: The network input's channel groups, in order: what ``ChannelConfig.names``, its
+#: ``image_mean`` / ``image_std`` and :func:`network_input` all read. RGB uses ImageNet
+#: statistics; PE and normals are already in [-1, 1] (mean 0, std 1).
+_CHANNEL_GROUPS: Tuple[_ChannelGroup, ...] = (
+    _ChannelGroup(  # rgb
+        enabled=lambda c: True,
+        names=lambda c: FRAME_LAYOUT.names[FRAME_LAYOUT.rgb],
+        mean=lambda c: IMAGENET_MEAN,
+        std=lambda c: IMAGENET_STD,
+        produce=lambda frames, c: frames[..., FRAME_LAYOUT.rgb, :, :],
+    ),
+    _ChannelGroup(  # depth
+        enabled=lambda c: True,
+        names=lambda c: FRAME_LAYOUT.names[_DEPTH],
+        mean=lambda c: (c.depth_mean,),
+        std=lambda c: (c.depth_std,),
+        produce=lambda frames, c: frames[..., _DEPTH, :, :],
+    ),
+    _ChannelGroup(  # uv
+        enabled=lambda c: c.uv,
+        names=lambda c: FRAME_LAYOUT.names[FRAME_LAYOUT.uv],
+        mean=lambda c: c.uv_statistics()[0],
+        std=lambda c: c.uv_statistics()[1],
+        produce=lambda frames, c: frames[..., FRAME_LAYOUT.uv, :, :],
+    ),
+    _ChannelGroup(  # xy
+        enabled=lambda c: c.xy,
+        names=lambda c: FRAME_LAYOUT.names[FRAME_LAYOUT.xy],
+        mean=lambda c: (0.0, 0.0),
+        std=lambda c: (c.xy_std, c.xy_std),
+        produce=lambda frames, c: frames[..., FRAME_LAYOUT.xy, :, :],
+    ),
+    _ChannelGroup(  # sinusoidal PE of (u, v)
+        enabled=lambda c: c.pe_dim > 0,
+        names=_pe_names,
+        mean=lambda c: (0.0,) * c.pe_dim,
+        std=lambda c: (1.0,) * c.pe_dim,
+        produce=_pe,
+    ),
+    _ChannelGroup(  # depth normals
+        enabled=lambda c: c.normals,
+        names=lambda c: ("normal_x", "normal_y", "normal_z"),
+        mean=lambda c: (0.0,) * 3,
+        std=lambda c: (1.0,) * 3,
+        produce=lambda frames, c: depth_normals(frame_points(frames)),
+    ),
+)
 
 
 def _reference_size(size: Any) -> Tuple[int, int]:
@@ -305,18 +368,7 @@ def network_input(frames: Tensor, config: ChannelConfig) -> Tensor:
         Tensor: ``[..., config.num_channels, H, W]`` in the order of ``config.names``.
     """
     _check_frame(frames)
-    L = FRAME_LAYOUT
-    parts = [frames[..., L.rgb, :, :], frames[..., L.depth : L.depth + 1, :, :]]
-    if config.uv:
-        parts.append(frames[..., L.uv, :, :])
-    if config.xy:
-        parts.append(frames[..., L.xy, :, :])
-    if config.pe_dim:
-        u, v = frames[..., L.uv, :, :].unbind(-3)
-        parts.append(sinusoidal_position_encoding(u, v, config.pe_dim))
-    if config.normals:
-        parts.append(depth_normals(frame_points(frames)))
-    return torch.cat(parts, dim=-3)
+    return torch.cat([group.produce(frames, config) for group in config._groups()], dim=-3)
 
 
 # --- encode_rgbd -------------------------------------------------------------------------------

@@ -13,13 +13,10 @@ from torch import Tensor
 from torchvision import _is_tracing
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
-from ..frame import ChannelConfig, network_input
+from ..frame import FRAME_LAYOUT, ChannelConfig, network_input
 from .validation import check_frame
 
 __all__ = ["Uni6DTransform"]
-
-# ChannelConfig.names starts with red, green, blue; every later channel is a geometric value
-_RGB = slice(0, 3)
 
 
 class Uni6DTransform(GeneralizedRCNNTransform):
@@ -108,15 +105,16 @@ class Uni6DTransform(GeneralizedRCNNTransform):
                     f"target obj_coords must be a float [3, H, W] map with the image's H, W = "
                     f"{list(image.shape[-2:])}, got {coords.dtype} {list(coords.shape)}"
                 )
-        # torchvision picks the size, resizes RGB bilinear and resizes boxes and masks
-        rgb, target = super().resize(image[_RGB], target)
+        # torchvision picks the size, resizes RGB bilinear and resizes boxes and masks; the
+        # network input starts with the frame's RGB channels, every later one is a geometric value
+        rgb, target = super().resize(image[FRAME_LAYOUT.rgb], target)
         size = rgb.shape[-2:]
         # the shortcut is for eager mode only: a trace would freeze the comparison of its
         # example's sizes. At scale 1 bilinear resampling samples each pixel at its own centre,
         # so rgb is image[:3] and the whole input is returned as it is
         if not _is_tracing() and size == image.shape[-2:]:
             return image, target
-        values = F.interpolate(image[None, _RGB.stop :], size=size, mode="nearest")[0]
+        values = F.interpolate(image[None, FRAME_LAYOUT.rgb.stop :], size=size, mode="nearest")[0]
         if target is not None and "obj_coords" in target:
             # the same nearest sampling as torchvision's masks, so each coordinate stays on its mask
             target["obj_coords"] = F.interpolate(target["obj_coords"][None], size=size, mode="nearest")[0]
