@@ -11,7 +11,6 @@ import trimesh
 from uni6d_tv.datasets.object_models import load_bop_models
 from uni6d_tv.synth.bop_writer import write_models
 from uni6d_tv.synth.objects import (
-    YCBV_OBJECT_NAMES,
     YCBV_SYMMETRIC_NAMES,
     default_objects,
     load_models_dir,

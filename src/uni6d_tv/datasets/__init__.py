@@ -19,6 +19,7 @@ from .object_models import (
     load_mesh,
     load_ycbv_models,
     point_set_diameter,
+    read_models_info,
     sample_surface_points,
 )
 from .targets import build_target, check_depth_units
@@ -33,6 +34,7 @@ __all__ = [
     "ObjectModelSet",
     "load_bop_models",
     "load_ycbv_models",
+    "read_models_info",
     "load_mesh",
     "point_set_diameter",
     "sample_surface_points",

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Iterator, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -39,6 +39,7 @@ __all__ = [
     "sample_surface_points",
     "load_mesh",
     "load_bop_models",
+    "read_models_info",
     "load_ycbv_models",
 ]
 
@@ -309,6 +310,22 @@ class ObjectModelSet(Mapping[int, ObjectModel]):
 # --- BOP ---------------------------------------------------------------------------------------
 
 
+def read_models_info(path: Path) -> Dict[int, Dict[str, Any]]:
+    """A BOP ``models_info.json``: each object's entry (``diameter``, ``symmetries_*``, mm) by obj_id.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not JSON, not an object, or keys that are not integer obj_ids.
+    """
+    infos = read_json(path, "BOP models_info.json")
+    if not isinstance(infos, dict):
+        raise ValueError(f"malformed BOP models_info.json {path}: expected an object keyed by obj_id")
+    try:
+        return {int(k): v for k, v in infos.items()}
+    except ValueError as exc:
+        raise ValueError(f"malformed BOP models_info.json {path}: keys must be integer obj_ids ({exc})") from exc
+
+
 def _bop_symmetries(info: Mapping, info_path: Path, obj_id: int):
     try:
         discrete = np.asarray(info.get("symmetries_discrete", []), dtype=np.float64).reshape(-1, 4, 4)
@@ -368,13 +385,7 @@ def load_bop_models(
     """
     models_dir = Path(models_dir)
     info_path = models_dir / "models_info.json"
-    infos = read_json(info_path, "BOP models_info.json")
-    if not isinstance(infos, dict):
-        raise ValueError(f"malformed BOP models_info.json {info_path}: expected an object keyed by obj_id")
-    try:
-        infos = {int(k): v for k, v in infos.items()}
-    except ValueError as exc:
-        raise ValueError(f"malformed BOP models_info.json {info_path}: keys must be integer obj_ids ({exc})") from exc
+    infos = read_models_info(info_path)
     wanted = sorted(infos) if obj_ids is None else sorted({int(i) for i in obj_ids})
     missing = [i for i in wanted if i not in infos]
     if missing:

@@ -25,12 +25,12 @@ if TYPE_CHECKING:
     from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE
     from .compose import ImageSynthesizer, SyntheticImage
     from .generate import generate_dataset
-    from .objects import ObjectModel, default_objects, load_models_dir, procedural_objects, ycb_objects
+    from .objects import SynthObject, default_objects, load_models_dir, procedural_objects, ycb_objects
     from .scene import Scene, SceneConfig
     from .shading import Appearance, DepthNoise
 
 __all__ = [
-    "ObjectModel",
+    "SynthObject",
     "default_objects",
     "load_models_dir",
     "procedural_objects",

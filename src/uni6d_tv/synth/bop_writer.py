@@ -32,7 +32,7 @@ import numpy as np
 import trimesh
 
 from .compose import SyntheticImage
-from .objects import ObjectModel
+from .objects import SynthObject
 
 __all__ = ["DEPTH_SCALE", "DEFAULT_SPLIT", "write_models", "write_camera", "ImageWriter", "write_scene_json"]
 
@@ -52,7 +52,7 @@ def _png(path: Path, image: np.ndarray, params) -> None:
         raise OSError(f"could not write {path}")
 
 
-def write_models(out_dir: Path, objects: Sequence[ObjectModel]) -> Path:
+def write_models(out_dir: Path, objects: Sequence[SynthObject]) -> Path:
     """Write ``models/obj_XXXXXX.ply`` (mm, vertex colours) and ``models/models_info.json``.
 
     Returns:

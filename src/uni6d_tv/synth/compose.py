@@ -14,7 +14,7 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-from .objects import ObjectModel
+from .objects import SynthObject
 from ..renderer import RaycastRenderer, RenderResult
 from .scene import Scene, SceneConfig, sample_scene
 from .shading import BACKGROUNDS, DepthNoise, lambert
@@ -53,7 +53,7 @@ class ImageSynthesizer:
     """Render random scenes of a set of objects.
 
     Args:
-        objects (Sequence[ObjectModel]): the objects (distinct ids).
+        objects (Sequence[SynthObject]): the objects (distinct ids).
         size (tuple[int, int]): ``(width, height)`` in pixels.
         seed (int): the run's seed; image ``i`` depends only on ``(seed, i)``.
         scene_config (SceneConfig): scene sampling ranges.
@@ -62,7 +62,7 @@ class ImageSynthesizer:
 
     def __init__(
         self,
-        objects: Sequence[ObjectModel],
+        objects: Sequence[SynthObject],
         size: Tuple[int, int],
         *,
         seed: int = 0,

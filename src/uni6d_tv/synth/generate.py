@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE, ImageWriter, write_camera, write_models, write_scene_json
 from .compose import ImageSynthesizer
-from .objects import ObjectModel, default_objects
+from .objects import SynthObject, default_objects
 from .scene import SceneConfig, default_intrinsics
 from .shading import DepthNoise
 
@@ -64,7 +64,7 @@ def generate_dataset(
     *,
     num_images: int,
     size: Tuple[int, int],
-    objects: Optional[Sequence[ObjectModel]] = None,
+    objects: Optional[Sequence[SynthObject]] = None,
     seed: int = 0,
     workers: Optional[int] = None,
     scene_config: SceneConfig = SceneConfig(),
@@ -85,7 +85,7 @@ def generate_dataset(
         out_dir (str or Path): the dataset root (created).
         num_images (int): number of images.
         size (tuple[int, int]): ``(width, height)`` in pixels.
-        objects (Sequence[ObjectModel], optional): the objects; default
+        objects (Sequence[SynthObject], optional): the objects; default
             :func:`~uni6d_tv.synth.objects.default_objects`.
         seed (int): the run's seed; the same seed gives identical files.
         workers (int, optional): processes; default all CPU cores. 1 renders in this process.

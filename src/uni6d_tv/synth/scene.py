@@ -12,7 +12,7 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-from .objects import ObjectModel
+from .objects import SynthObject
 from .shading import BACKGROUNDS
 
 __all__ = ["SceneConfig", "Scene", "look_at", "default_intrinsics", "sample_scene"]
@@ -129,7 +129,7 @@ _RESTING = [
 ]
 
 
-def _place_objects(rng: np.random.Generator, objects: Sequence[ObjectModel], spread: float):
+def _place_objects(rng: np.random.Generator, objects: Sequence[SynthObject], spread: float):
     """World poses of objects resting on ``z = 0`` without overlapping footprints (when possible)."""
     placed = []  # (R_world, t_world, xy, radius)
     for obj in objects:
@@ -148,13 +148,13 @@ def _place_objects(rng: np.random.Generator, objects: Sequence[ObjectModel], spr
 
 
 def sample_scene(
-    rng: np.random.Generator, objects: Sequence[ObjectModel], width: int, height: int, config: SceneConfig
+    rng: np.random.Generator, objects: Sequence[SynthObject], width: int, height: int, config: SceneConfig
 ) -> Scene:
     """Draw a random scene: a subset of ``objects`` on the plane and a camera over the hemisphere.
 
     Args:
         rng (np.random.Generator): the only source of randomness.
-        objects (Sequence[ObjectModel]): objects to choose from (distinct ones per image).
+        objects (Sequence[SynthObject]): objects to choose from (distinct ones per image).
         width (int): image width in pixels.
         height (int): image height in pixels.
         config (SceneConfig): the sampling ranges.
