@@ -32,7 +32,7 @@ import torch.utils.data
 from ..geometry import check_intrinsics
 from .bad_frames import BadFrameSkipper
 from .classes import DatasetClasses
-from .files import read_image, read_image_size, read_json
+from .files import int_keyed, read_image, read_image_size, read_json
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import ObjectModelSet, load_bop_models
 from .targets import build_sample, check_depth_units
@@ -93,15 +93,6 @@ def _intrinsics(value: Any, where: str) -> np.ndarray:
     except ValueError as exc:
         raise ValueError(f"malformed {where}: 'cam_K' (row-major [fx, 0, cx, 0, fy, cy, 0, 0, 1]) is wrong: {exc}") from exc
     return K
-
-
-def _image_keyed(data: Any, path: Path) -> Dict[int, Any]:
-    if not isinstance(data, dict):
-        raise ValueError(f"malformed {path}: expected an object keyed by image id")
-    try:
-        return {int(k): v for k, v in data.items()}
-    except ValueError as exc:
-        raise ValueError(f"malformed {path}: keys must be integer image ids ({exc})") from exc
 
 
 def read_bop_test_targets(path: Union[str, Path]) -> List[Tuple[int, int]]:
@@ -254,12 +245,12 @@ class BOPDataset(torch.utils.data.Dataset):
     def _index_scene(self, scene_dir: Path, pairs: Optional[set]) -> List[_Image]:
         scene_id = int(scene_dir.name)
         gt_path, camera_path, info_path = (scene_dir / f for f in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"))
-        scene_gt = _image_keyed(read_json(gt_path, "BOP scene_gt.json"), gt_path)
-        scene_camera = _image_keyed(read_json(camera_path, "BOP scene_camera.json"), camera_path)
+        scene_gt = int_keyed(read_json(gt_path, "BOP scene_gt.json"), str(gt_path), "image id")
+        scene_camera = int_keyed(read_json(camera_path, "BOP scene_camera.json"), str(camera_path), "image id")
         need_info = self.min_visib_fract > 0
         scene_info = {}
         if need_info or info_path.is_file():
-            scene_info = _image_keyed(read_json(info_path, "BOP scene_gt_info.json"), info_path)
+            scene_info = int_keyed(read_json(info_path, "BOP scene_gt_info.json"), str(info_path), "image id")
         unannotated = sorted(set(scene_camera) - set(scene_gt))
         if pairs is not None:
             unannotated = [im_id for im_id in unannotated if (scene_id, im_id) in pairs]

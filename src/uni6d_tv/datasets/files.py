@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Tuple
+from typing import Any, Dict, Tuple
 
 import cv2
 import numpy as np
 
-__all__ = ["read_json", "read_image", "read_image_size", "require_file", "path_inside"]
+__all__ = ["read_json", "int_keyed", "read_image", "read_image_size", "require_file", "path_inside"]
 
 
 def require_file(path: Path, what: str) -> Path:
@@ -58,6 +58,20 @@ def read_json(path: Path, what: str = "JSON file") -> Any:
             return json.load(f)
     except json.JSONDecodeError as exc:
         raise ValueError(f"malformed {what} {path}: {exc}") from exc
+
+
+def int_keyed(data: Any, where: str, key: str) -> Dict[int, Any]:
+    """A JSON object keyed by integers (BOP's obj_ids, image ids), with int keys.
+
+    Raises:
+        ValueError: naming ``where``, when ``data`` is not an object or a key is not an integer ``key``.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"malformed {where}: expected an object keyed by {key}")
+    try:
+        return {int(k): v for k, v in data.items()}
+    except ValueError as exc:
+        raise ValueError(f"malformed {where}: keys must be integer {key}s ({exc})") from exc
 
 
 def read_image(path: Path, what: str, *, color: bool = False) -> np.ndarray:

@@ -27,7 +27,7 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError
 from torch import Tensor
 
-from .files import read_json, require_file
+from .files import int_keyed, read_json, require_file
 
 __all__ = [
     "ObjectModel",
@@ -317,13 +317,7 @@ def read_models_info(path: Path) -> Dict[int, Dict[str, Any]]:
         FileNotFoundError: no such file.
         ValueError: not JSON, not an object, or keys that are not integer obj_ids.
     """
-    infos = read_json(path, "BOP models_info.json")
-    if not isinstance(infos, dict):
-        raise ValueError(f"malformed BOP models_info.json {path}: expected an object keyed by obj_id")
-    try:
-        return {int(k): v for k, v in infos.items()}
-    except ValueError as exc:
-        raise ValueError(f"malformed BOP models_info.json {path}: keys must be integer obj_ids ({exc})") from exc
+    return int_keyed(read_json(path, "BOP models_info.json"), f"BOP models_info.json {path}", "obj_id")
 
 
 def _bop_symmetries(info: Mapping, info_path: Path, obj_id: int):
