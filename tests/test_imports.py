@@ -41,6 +41,20 @@ def test_the_uni6d_parser_loads_no_heavy_dependency():
     assert loaded == []
 
 
+def test_the_uni6d_parser_loads_the_cli_package_and_the_training_config_only():
+    """Every command module is in ``uni6d_tv.cli``; of the library only ``TrainConfig``'s
+    module (plain dataclasses: the train options' defaults) is read to build the parser."""
+    loaded = _run(
+        "import uni6d_tv.cli\nuni6d_tv.cli.build_parser()\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('uni6d_tv'))))"
+    )
+    from uni6d_tv.cli import COMMAND_MODULES
+
+    assert set(COMMAND_MODULES) <= set(loaded)
+    outside_cli = {m for m in loaded if not m.startswith("uni6d_tv.cli")}
+    assert outside_cli == {"uni6d_tv", "uni6d_tv._lazy", "uni6d_tv.engine", "uni6d_tv.engine.config"}
+
+
 def test_import_uni6d_tv_loads_nothing_heavy():
     loaded = _run(f"import uni6d_tv\nprint(json.dumps({_loaded(HEAVY + LIBRARY)}))")
     assert loaded == []
