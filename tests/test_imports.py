@@ -13,7 +13,10 @@ import pytest
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 HEAVY = ("torch", "torchvision", "numpy", "cv2", "trimesh", "scipy", "pycocotools")
-LIBRARY = ("uni6d_tv.engine.train", "uni6d_tv.datasets", "uni6d_tv.metrics", "uni6d_tv.synth.renderer")
+LIBRARY = (
+    "uni6d_tv.engine.train", "uni6d_tv.engine.evaluate", "uni6d_tv.datasets", "uni6d_tv.metrics", "uni6d_tv.renderer",
+    "uni6d_tv.demo.run",
+)
 
 
 def _run(code: str) -> dict:
@@ -36,6 +39,20 @@ def _loaded(names):
 def test_the_uni6d_parser_loads_no_heavy_dependency():
     loaded = _run(f"import uni6d_tv.cli\nuni6d_tv.cli.build_parser()\nprint(json.dumps({_loaded(HEAVY + LIBRARY)}))")
     assert loaded == []
+
+
+def test_the_uni6d_parser_loads_the_cli_package_and_the_training_config_only():
+    """Every command module is in ``uni6d_tv.cli``; of the library only ``TrainConfig``'s
+    module (plain dataclasses: the train options' defaults) is read to build the parser."""
+    loaded = _run(
+        "import uni6d_tv.cli\nuni6d_tv.cli.build_parser()\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('uni6d_tv'))))"
+    )
+    from uni6d_tv.cli import COMMAND_MODULES
+
+    assert set(COMMAND_MODULES) <= set(loaded)
+    outside_cli = {m for m in loaded if not m.startswith("uni6d_tv.cli")}
+    assert outside_cli == {"uni6d_tv", "uni6d_tv._lazy", "uni6d_tv.engine", "uni6d_tv.engine.config"}
 
 
 def test_import_uni6d_tv_loads_nothing_heavy():

@@ -25,7 +25,8 @@ from uni6d_tv.metrics import (
     vsd_error,
     write_bop_results,
 )
-from uni6d_tv.synth import RaycastRenderer, SceneConfig, generate_dataset, procedural_objects
+from uni6d_tv.renderer import RaycastRenderer
+from uni6d_tv.synth import SceneConfig, generate_dataset, procedural_objects
 
 LMO_MODELS_EVAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo" / "models_eval"
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
@@ -317,7 +318,7 @@ def test_models_eval_and_the_test_targets_are_used_when_the_dataset_has_them(syn
     import shutil
 
     from uni6d_tv.datasets import BOPDataset
-    from uni6d_tv.engine.eval_command import _evaluation_models
+    from uni6d_tv.cli.eval import _evaluation_models
     from uni6d_tv.metrics import open_bop_split
 
     root = tmp_path / "with_eval"

@@ -6,6 +6,7 @@ Every loader returns ``(frame, target)`` samples: ``frame`` an ``encode_rgbd``
 """
 
 from .bop import BOPDataset, read_bop_test_targets
+from .classes import DatasetClasses
 from .depth_fill import DepthHoleFilling, fill_depth_holes
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import (
@@ -18,6 +19,7 @@ from .object_models import (
     load_mesh,
     load_ycbv_models,
     point_set_diameter,
+    read_models_info,
     sample_surface_points,
 )
 from .targets import build_target, check_depth_units
@@ -27,10 +29,12 @@ __all__ = [
     "BOPDataset",
     "read_bop_test_targets",
     "YCBVideoDataset",
+    "DatasetClasses",
     "ObjectModel",
     "ObjectModelSet",
     "load_bop_models",
     "load_ycbv_models",
+    "read_models_info",
     "load_mesh",
     "point_set_diameter",
     "sample_surface_points",

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterable, Iterator, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Iterator, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -27,7 +27,7 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError
 from torch import Tensor
 
-from .files import read_json, require_file
+from .files import int_keyed, read_json, require_file
 
 __all__ = [
     "ObjectModel",
@@ -39,6 +39,7 @@ __all__ = [
     "sample_surface_points",
     "load_mesh",
     "load_bop_models",
+    "read_models_info",
     "load_ycbv_models",
 ]
 
@@ -292,34 +293,31 @@ class ObjectModelSet(Mapping[int, ObjectModel]):
         Args:
             label_map (Mapping[int, int], optional): object id -> class label (1-based, as
                 the dataset's targets); identity by default.
-            num_points (int, optional): points per class; the models' own ``points`` count by
-                default (all must then agree). A deterministic subset is taken otherwise.
+            num_points (int, optional): points per class (see
+                :meth:`DatasetClasses.object_points <uni6d_tv.datasets.DatasetClasses.object_points>`).
 
         Returns:
             Tensor: ``[num_classes, P, 3]`` float32, metres, indexed by label; row 0 is the
             background and stays zero, so ``num_classes = max label + 1`` as torchvision
             counts classes.
         """
+        from .classes import DatasetClasses
+
         label_map = {i: i for i in self._models} if label_map is None else dict(label_map)
-        if not label_map:
-            raise ValueError("object_points needs at least one labelled object")
-        counts = {m.points.shape[0] for m in self._models.values()}
-        if num_points is None:
-            if len(counts) != 1:
-                raise ValueError(f"models have different point counts {sorted(counts)}: pass num_points")
-            num_points = counts.pop()
-        out = torch.zeros(max(label_map.values()) + 1, num_points, 3)
-        for obj_id, label in label_map.items():
-            if label < 1:
-                raise ValueError(f"label_map maps object {obj_id} to label {label}; labels start at 1 (0 is background)")
-            points = self[obj_id].points
-            if points.shape[0] != num_points:
-                points = torch.from_numpy(_subsample(points.numpy(), num_points, seed=obj_id))
-            out[label] = points
-        return out
+        return DatasetClasses.from_models(self, label_map).object_points(num_points)
 
 
 # --- BOP ---------------------------------------------------------------------------------------
+
+
+def read_models_info(path: Path) -> Dict[int, Dict[str, Any]]:
+    """A BOP ``models_info.json``: each object's entry (``diameter``, ``symmetries_*``, mm) by obj_id.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not JSON, not an object, or keys that are not integer obj_ids.
+    """
+    return int_keyed(read_json(path, "BOP models_info.json"), f"BOP models_info.json {path}", "obj_id")
 
 
 def _bop_symmetries(info: Mapping, info_path: Path, obj_id: int):
@@ -381,13 +379,7 @@ def load_bop_models(
     """
     models_dir = Path(models_dir)
     info_path = models_dir / "models_info.json"
-    infos = read_json(info_path, "BOP models_info.json")
-    if not isinstance(infos, dict):
-        raise ValueError(f"malformed BOP models_info.json {info_path}: expected an object keyed by obj_id")
-    try:
-        infos = {int(k): v for k, v in infos.items()}
-    except ValueError as exc:
-        raise ValueError(f"malformed BOP models_info.json {info_path}: keys must be integer obj_ids ({exc})") from exc
+    infos = read_models_info(info_path)
     wanted = sorted(infos) if obj_ids is None else sorted({int(i) for i in obj_ids})
     missing = [i for i in wanted if i not in infos]
     if missing:

@@ -1,26 +1,26 @@
-"""Training, evaluation, prediction and overlays for torchvision-style detection models.
+"""Training, evaluation and prediction for torchvision-style detection models.
 
 ``fit(model, train_dataset, config, out_dir=...)`` trains any model that follows torchvision's
 detection API (``model(images, targets) -> loss dict`` in train mode) with the Uni6D recipe,
 on one process or under ``torchrun``; checkpoints hold the model's builder spec so
 :func:`load_model` rebuilds it from the file alone. :func:`evaluate` scores a pose model on a
-dataset with :mod:`uni6d_tv.metrics`; :func:`predict`, :func:`draw_poses` and
-:func:`write_predictions` serve ``uni6d predict``.
+dataset with :mod:`uni6d_tv.metrics`; :func:`predict` and
+:func:`write_predictions` serve ``uni6d predict`` (its pictures are :mod:`uni6d_tv.overlay`'s).
 
 Example::
 
+    from uni6d_tv import ChannelConfig
     from uni6d_tv.datasets import BOPDataset
-    from uni6d_tv.engine import ModelSpec, TrainConfig, fit, evaluate
+    from uni6d_tv.engine import TrainConfig, fit, evaluate, model_spec_for
 
     data = BOPDataset("data/synth", "train_synt")
-    spec = ModelSpec("uni6d_resnet18_fpn", {"num_classes": data.num_classes,
-                     "object_points": data.object_points(500), "symmetric_classes": data.symmetric_labels})
+    spec = model_spec_for(data, "uni6d_resnet18_fpn", channels=ChannelConfig(), num_model_points=500)
     model = spec.build()
     fit(model, data, TrainConfig(epochs=40), out_dir="runs/r18", model_spec=spec)
     print(evaluate(model, BOPDataset("data/synth", "test")).report)
 
 Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
-command modules kept here import without torch.
+command modules (:mod:`uni6d_tv.cli`) import their parts without loading torch first.
 """
 
 from typing import TYPE_CHECKING
@@ -35,12 +35,12 @@ if TYPE_CHECKING:
         check_writable_dir,
         load_checkpoint,
         load_model,
+        model_spec_for,
         save_checkpoint,
     )
     from .config import TrainConfig
     from .data import GroupedBatchSampler, SeededDataset, collate_fn
-    from .evaluate import DatasetClasses, EvaluationResult, evaluate, fit_evaluator
-    from .overlay import box_corners, draw_frame_poses, draw_poses, intrinsics_from_frame, save_png
+    from .evaluate import EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
     from .schedule import build_lr_scheduler, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
@@ -53,6 +53,7 @@ __all__ = [
     "CHECKPOINT_NAME",
     "LOG_NAME",
     "ModelSpec",
+    "model_spec_for",
     "CHECKPOINT_FORMAT",
     "build_model",
     "load_model",
@@ -66,18 +67,14 @@ __all__ = [
     "rt_weight_at",
     "evaluate",
     "fit_evaluator",
-    "DatasetClasses",
     "EvaluationResult",
+    "predictions",
+    "PredictedBatch",
     "predict",
     "read_rgbd",
     "parse_intrinsics",
     "detection_records",
     "write_predictions",
-    "draw_poses",
-    "draw_frame_poses",
-    "box_corners",
-    "intrinsics_from_frame",
-    "save_png",
 ]
 
 _lazy.install(__name__)

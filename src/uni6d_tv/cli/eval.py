@@ -10,7 +10,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from .cli_common import (
+from .common import (
     add_command_parser,
     add_dataset_arguments,
     choose_split,
@@ -95,8 +95,9 @@ def run(args: argparse.Namespace) -> int:
     import torch.utils.data
 
     from ..metrics import COCO_STAT_NAMES, bop_results_filename, write_bop_coco_results, write_bop_results
-    from .checkpoint import load_model
-    from .evaluate import DatasetClasses, evaluate, pose_source_table
+    from ..engine.checkpoint import load_model
+    from ..datasets import DatasetClasses
+    from ..engine.evaluate import evaluate, pose_source_table
 
     out = output_folder(args.out, what="evaluation output folder (--out)")
     metric_sets = _metric_sets(args.metrics, args.dataset_format)
@@ -131,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     eval_models, eval_models_name = _evaluation_models(args, dataset)
-    classes = DatasetClasses.of(dataset, models=eval_models)
+    classes = DatasetClasses.from_models(eval_models, dataset.label_map) if eval_models is not None else dataset.classes
     evaluated = dataset
     if args.max_images is not None:
         evaluated = torch.utils.data.Subset(dataset, range(min(args.max_images, len(dataset))))
