@@ -95,7 +95,7 @@ def get_dataset(is_train, args, references):
     """
     split = args.train_split if is_train else args.val_split
     dataset = BOPDataset(args.data_path, split, transforms=dataset_transforms(is_train, args, references))
-    return dataset, dataset.num_classes
+    return dataset, dataset.classes.num_classes
 
 
 def build_model(arch, dataset, **kwargs):
@@ -122,8 +122,8 @@ def build_model(arch, dataset, **kwargs):
     channels = uni6d_tv.ChannelConfig.from_frames(spread_frames(dataset, 16), "all", reference_size=(width, height))
     return torchvision.models.get_model(
         arch,
-        object_points=dataset.object_points(),
-        symmetric_classes=dataset.symmetric_labels,
+        object_points=dataset.classes.object_points(),
+        symmetric_classes=dataset.classes.symmetric,
         channels=channels,
         min_size=min(height, width),
         max_size=max(height, width),

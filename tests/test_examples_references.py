@@ -73,7 +73,7 @@ def test_get_dataset_without_v2_gives_uni6d_presets(bop_root):
     args = _args(bop_root, use_v2=False)
     train, num_classes = example.get_dataset(True, args, references=StandInReferences)
     test, _ = example.get_dataset(False, args, references=StandInReferences)
-    assert (len(train), len(test)) == (4, 2) and num_classes == train.num_classes == 4  # obj_ids 1-3 + background
+    assert (len(train), len(test)) == (4, 2) and num_classes == train.classes.num_classes == 4  # obj_ids 1-3 + background
     assert isinstance(train.transforms, Uni6DPresetTrain) and isinstance(test.transforms, Uni6DPresetEval)
     frame, _ = test[0]
     assert isinstance(frame, RGBDFrame) and frame.shape == (8, HEIGHT, WIDTH)
@@ -102,11 +102,11 @@ def test_build_model_passes_the_datasets_objects_and_trains_a_step(bop_root):
                                 num_classes=num_classes, trainable_backbone_layers=None, **FEW_PROPOSALS)  # fmt: skip
     points = model.roi_heads.object_points
     assert points.shape[0] == num_classes and points[1:].abs().amax() > 0
-    dataset_points = train.object_points().to(points.dtype)
+    dataset_points = train.classes.object_points().to(points.dtype)
     for label in range(1, num_classes):  # the model keeps a subset of each class's points
         distances = torch.cdist(points[label], dataset_points[label], compute_mode="donot_use_mm_for_euclid_dist")
         assert distances.amin(1).max() < 1e-6
-    assert model.roi_heads.symmetric.nonzero()[:, 0].tolist() == sorted(train.symmetric_labels)
+    assert model.roi_heads.symmetric.nonzero()[:, 0].tolist() == sorted(train.classes.symmetric)
     assert tuple(model.transform.min_size) == (HEIGHT,) and model.transform.max_size == WIDTH
     # normalised with the frames' own depths, not ChannelConfig's 1 m default
     frame = train[0][0]
