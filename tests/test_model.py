@@ -157,6 +157,27 @@ def test_training_losses_finite(batch):
     assert model.backbone.body.conv1.weight.grad[:, 3:].abs().sum() > 0  # the extra channels learn
 
 
+def test_training_rt_head_reads_the_box_pool_rows_of_its_positives(batch):
+    """In training the RT head takes the box pooler's rows of the positive RoIs instead of pooling
+    them again: the same values as a second RoI-Align of the positives."""
+    frames, targets = batch
+    model = small_model().train()
+    heads = model.roi_heads
+    pool_calls, pose_calls = [], []
+    heads.box_roi_pool.register_forward_hook(lambda module, args, output: pool_calls.append(args))
+    forward_pose = heads._forward_pose
+    heads._forward_pose = lambda pooled, rois, *args: pose_calls.append((pooled, rois)) or forward_pose(pooled, rois, *args)
+    losses = model(frames, targets)
+    assert len(pool_calls) == 1 and len(pose_calls) == 1  # one RoI-Align on the box pooler's grid
+    (features, _, image_shapes), (pooled, rois) = pool_calls[0], pose_calls[0]
+    assert sum(len(b) for b in rois.boxes) > 0
+    with torch.no_grad():
+        repooled = heads.box_roi_pool(features, rois.boxes, image_shapes)
+    torch.testing.assert_close(pooled, repooled, rtol=0, atol=0)
+    sum(losses.values()).backward()
+    assert heads.rt_head.fc6.weight.grad.abs().sum() > 0
+
+
 def loss_rt_history(model, frame, target, steps):
     """``loss_rt`` over ``steps`` Adam steps of ``model`` on one scene (all losses trained)."""
     model.train()

@@ -49,6 +49,32 @@ def test_loss_rt_symmetric_uses_add_s():
     assert add_s < 1e-6
 
 
+def test_loss_rt_add_s_value_and_gradient_are_the_definitions():
+    # ADD-S written out: every true point's distance to every predicted point, the nearest one
+    # kept; loss_rt finds the nearest point without autograd and must give the same gradient
+    torch.manual_seed(0)
+    points = cube_points(n=4)[None].expand(3, -1, -1) + 0.01 * torch.randn(3, 56, 3)
+    true_R, true_t = axis_angle((1, 2, 3), 0.4)[None].expand(3, 3, 3), torch.tensor([[0.05, -0.02, 0.7]] * 3)
+    quaternions = torch.randn(3, 4, requires_grad=True)
+    translations = (true_t + 0.02 * torch.randn(3, 3)).requires_grad_()
+    symmetric = torch.tensor([True, False, True])
+
+    def reference(R, t):
+        predicted = points @ R.transpose(1, 2) + t[:, None]
+        true = points @ true_R.transpose(1, 2) + true_t[:, None]
+        add = (predicted - true).norm(dim=-1).mean(dim=-1)
+        add_s = (true[:, :, None] - predicted[:, None]).norm(dim=-1).min(dim=-1).values.mean(dim=-1)
+        return torch.where(symmetric, add_s, add).mean()
+
+    grads = []
+    for loss_fn in (lambda R, t: loss_rt(R, t, true_R, true_t, points, symmetric), reference):
+        loss = loss_fn(quaternion_to_rotation_matrix(quaternions), translations)
+        grads.append((loss.detach(), *torch.autograd.grad(loss, (quaternions, translations))))
+    assert grads[0][0] > 1e-3
+    for ours, expected in zip(*grads):
+        torch.testing.assert_close(ours, expected)
+
+
 def test_loss_rt_mixes_add_and_add_s_per_roi():
     points = cube_points()[None].expand(2, -1, -1)
     turn = axis_angle((0, 0, 1), math.pi / 2)[None].expand(2, 3, 3)

@@ -111,9 +111,14 @@ def loss_rt(
     distances = (predicted - true).norm(dim=-1).mean(dim=-1)
     if symmetric.any():
         index = torch.where(symmetric)[0]
-        # the exact (non-matmul) cdist keeps zero distances and their gradients exact
-        pairwise = torch.cdist(true[index], predicted[index], compute_mode="donot_use_mm_for_euclid_dist")
-        distances = distances.index_put((index,), pairwise.min(dim=-1).values.mean(dim=-1))
+        true_sym, predicted_sym = true[index], predicted[index]
+        # only the nearest point's distance carries a gradient, so the [S, P, P] distances are
+        # found without autograd (exact, non-matmul cdist: zero distances stay exact) and the
+        # nearest points' distances recomputed with it; cdist's backward would cost more
+        with torch.no_grad():
+            nearest = torch.cdist(true_sym, predicted_sym, compute_mode="donot_use_mm_for_euclid_dist").argmin(dim=-1)
+        matched = predicted_sym.gather(1, nearest[..., None].expand(-1, -1, 3))
+        distances = distances.index_put((index,), (true_sym - matched).norm(dim=-1).mean(dim=-1))
     return distances.mean()
 
 
@@ -434,20 +439,27 @@ class Uni6DRoIHeads(RoIHeads):
                     "pass object_points=... to the model or its builder"
                 )
             proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
-            result, losses = self._forward_box(features, proposals, image_shapes, labels, regression_targets)
+            box_pooled = self.box_roi_pool(features, proposals, image_shapes)
+            result, losses = self._forward_box(box_pooled, proposals, image_shapes, labels, regression_targets)
             positive = [torch.where(image_labels > 0)[0] for image_labels in labels]
             rois = _RoIs(
                 boxes=[p[pos] for p, pos in zip(proposals, positive)],
                 labels=[lab[pos] for lab, pos in zip(labels, positive)],
                 matched_idxs=[m[pos] for m, pos in zip(matched_idxs, positive)],
             )
+            # the RT head pools the positives on the box pooler's grid, which the box head has
+            # just done: RoI-Align pools each RoI on its own, so these rows are the same values
+            # without a second RoI-Align (and its backward) over the positives
+            pose_pooled = box_pooled[torch.where(torch.cat(labels) > 0)[0]]
         else:
-            result, losses = self._forward_box(features, proposals, image_shapes)
+            box_pooled = self.box_roi_pool(features, proposals, image_shapes)
+            result, losses = self._forward_box(box_pooled, proposals, image_shapes)
             rois = _RoIs(boxes=[r["boxes"] for r in result], labels=[r["labels"] for r in result], matched_idxs=None)
+            pose_pooled = self.box_roi_pool(features, rois.boxes, image_shapes)
 
         mask_features = self.mask_roi_pool(features, rois.boxes, image_shapes)
         losses.update(self._forward_mask(mask_features, rois, targets, result))
-        losses.update(self._forward_pose(features, rois, image_shapes, targets, result, network_input))
+        losses.update(self._forward_pose(pose_pooled, rois, targets, result, network_input))
         fits_pose = not self.training and (self.pose_source != "rt" or self.return_pose_candidates)
         if self.training or self.return_obj_coords or (fits_pose and self._needs_abc()):
             losses.update(self._forward_abc(mask_features, rois, targets, result))
@@ -460,13 +472,13 @@ class Uni6DRoIHeads(RoIHeads):
 
     def _forward_box(
         self,
-        features: Dict[str, Tensor],
+        box_pooled: Tensor,
         proposals: List[Tensor],
         image_shapes: List[Tuple[int, int]],
         labels: Optional[List[Tensor]] = None,
         regression_targets: Optional[List[Tensor]] = None,
     ) -> Tuple[List[Dict[str, Tensor]], Dict[str, Tensor]]:
-        box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        box_features = self.box_head(box_pooled)
         class_logits, box_regression = self.box_predictor(box_features)
         if self.training:
             loss_classifier, loss_box_reg = fastrcnn_loss(class_logits, box_regression, labels, regression_targets)
@@ -492,15 +504,14 @@ class Uni6DRoIHeads(RoIHeads):
 
     def _forward_pose(
         self,
-        features: Dict[str, Tensor],
+        pooled: Tensor,
         rois: _RoIs,
-        image_shapes: List[Tuple[int, int]],
         targets: Optional[List[Dict[str, Tensor]]],
         result: List[Dict[str, Tensor]],
         network_input: Optional[Tensor],
     ) -> Dict[str, Tensor]:
+        """The RT head on ``pooled``, ``[K, C, S, S]`` the box pooler's features of ``rois``."""
         labels = torch.cat(rois.labels)
-        pooled = self.box_roi_pool(features, rois.boxes, image_shapes)
         if self.rt_input_channels:
             if network_input is None:
                 raise ValueError(
