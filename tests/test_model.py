@@ -166,7 +166,12 @@ def test_training_rt_head_reads_the_box_pool_rows_of_its_positives(batch):
     pool_calls, pose_calls = [], []
     heads.box_roi_pool.register_forward_hook(lambda module, args, output: pool_calls.append(args))
     forward_pose = heads._forward_pose
-    heads._forward_pose = lambda pooled, rois, *args: pose_calls.append((pooled, rois)) or forward_pose(pooled, rois, *args)
+
+    def recorded_forward_pose(pooled, rois, *args):
+        pose_calls.append((pooled, rois))
+        return forward_pose(pooled, rois, *args)
+
+    heads._forward_pose = recorded_forward_pose
     losses = model(frames, targets)
     assert len(pool_calls) == 1 and len(pose_calls) == 1  # one RoI-Align on the box pooler's grid
     (features, _, image_shapes), (pooled, rois) = pool_calls[0], pose_calls[0]
