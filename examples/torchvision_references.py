@@ -36,6 +36,7 @@ import os
 import sys
 from pathlib import Path
 
+import torch
 import torchvision
 from torchvision.models._api import register_model
 
@@ -169,7 +170,10 @@ def main(argv=None):
     if not args.use_v2:
         print("the references' v1 presets take PIL images: using uni6d_tv.transforms.Uni6DPresetTrain / "
               "Uni6DPresetEval, not --data-augmentation (pass --use-v2 for the references' own presets)")  # fmt: skip
-    references.main(args)
+    # the references save their argparse.Namespace in each checkpoint and read it back with
+    # torch.load(..., weights_only=True) on --resume, which refuses that class unless allowed
+    with torch.serialization.safe_globals([argparse.Namespace]):
+        references.main(args)
 
 
 if __name__ == "__main__":
