@@ -23,6 +23,7 @@ from uni6d_tv.geometry import project, quaternion_to_rotation_matrix
 TINY = {
     "num_train": 6, "num_test": 3, "epochs": 1, "batch_size": 2, "lr_milestones": [], "rt_weights": [1],
     "rt_weight_milestones": [0], "eval_points": 100, "num_model_points": 64, "num_overlays": 2, "workers": 1,
+    "abc_weight": 2.0,
 }  # fmt: skip
 
 
@@ -152,6 +153,14 @@ def test_settings_from_args():
         DemoSettings(epochs=0)
 
 
+def test_texture_setting_paints_the_objects():
+    for texture in ("pattern", "gradient"):
+        objects, _ = demo._demo_objects(DemoSettings.full().objects[:2], None, texture)
+        assert {obj.appearance.kind for obj in objects} == {"procedural" if texture == "pattern" else "gradient"}
+    with pytest.raises(ValueError, match="texture must be one of"):
+        demo._demo_objects(DemoSettings.full().objects[:1], None, "stripes")
+
+
 def test_quick_is_smaller_than_full():
     quick, full = DemoSettings.quick(), DemoSettings.full()
     assert quick.num_train * quick.epochs < full.num_train * full.epochs
@@ -233,6 +242,7 @@ def test_tiny_demo_end_to_end(tmp_path):
 
     model, spec, checkpoint = load_model(out / "train" / "last.pt", arch_prefix="uni6d")
     assert spec.arch == "uni6d_resnet18_fpn"
+    assert model.loss_weights["abc"] == TINY["abc_weight"]
     assert checkpoint["metadata"]["class_names"][1] == DemoSettings.full().objects[0]
 
 

@@ -14,6 +14,7 @@ from uni6d_tv.synth.objects import (
     YCBV_OBJECT_NAMES,
     YCBV_SYMMETRIC_NAMES,
     default_objects,
+    gradient_appearance,
     load_models_dir,
     pattern_appearance,
     procedural_objects,
@@ -225,6 +226,36 @@ def test_procedural_pattern_makes_the_sides_differ():
         for R in rotations:  # the shape maps onto itself, its colours do not
             moved = obj.appearance.pattern_color(points @ R.T)
             assert np.abs(moved - colours).mean() > 0.05, obj.name
+
+
+def test_gradient_colour_is_an_invertible_affine_map_of_the_position():
+    """Each point of an untextured object gets its own colour: the albedo is affine in x_obj,
+    each channel spans [0, 1] times the ramp's weight over the box, and x_obj is recovered
+    from the colour exactly (what the abc head is asked to learn)."""
+    objects = procedural_objects(texture="gradient")
+    again = procedural_objects(texture="gradient")
+    for obj, same in zip(objects, again):
+        appearance = obj.appearance
+        assert appearance.kind == "gradient"
+        points, faces, weights = _surface(obj.mesh)
+        colours = appearance.albedo(faces, weights)
+        np.testing.assert_array_equal(colours, same.appearance.albedo(faces, weights))
+        assert colours.min() >= 0.0 and colours.max() <= 1.0
+        recovered = np.linalg.solve(appearance.color_matrix, (colours - appearance.color_offset).T).T
+        np.testing.assert_allclose(recovered, points, atol=1e-5)
+        corners = trimesh.bounds.corners(obj.mesh.bounds)
+        span = np.ptp(corners @ appearance.color_matrix.T, axis=0)
+        np.testing.assert_allclose(span, 0.7, atol=1e-6)  # the default strength
+        for entry in obj.symmetries.get("symmetries_continuous", []):  # a symmetric shape turned looks different
+            R = trimesh.transformations.rotation_matrix(np.pi, entry["axis"])[:3, :3]
+            moved = np.clip(appearance.color_offset + points @ R.T @ appearance.color_matrix.T, 0, 1)
+            assert np.abs(moved - colours).mean() > 0.05, obj.name
+    box = objects[0].mesh
+    assert not np.allclose(gradient_appearance(box, obj_id=2).color_matrix, objects[0].appearance.color_matrix)
+    with pytest.raises(ValueError, match="texture must be one of"):
+        procedural_objects(texture="stripes")
+    with pytest.raises(ValueError, match="bounds"):
+        Appearance.gradient(np.asarray(box.triangles), (10, 20, 30), seed=0, bounds=np.zeros((2, 3)))
 
 
 def test_backgrounds_are_checked_and_unlike_the_patterns():

@@ -22,13 +22,14 @@ __all__ = ["Appearance", "lambert", "smooth_noise", "noise_image", "desaturated_
 
 @dataclass
 class Appearance:
-    """How an object's surface is coloured: a flat colour, per-vertex colours, a UV texture or
-    a procedural pattern of the object-frame position.
+    """How an object's surface is coloured: a flat colour, per-vertex colours, a UV texture, a
+    procedural pattern or an affine colour gradient of the object-frame position.
 
-    Build one with :meth:`flat`, :meth:`vertex_colored`, :meth:`textured` or :meth:`procedural`.
+    Build one with :meth:`flat`, :meth:`vertex_colored`, :meth:`textured`, :meth:`procedural`
+    or :meth:`gradient`.
 
     Attributes:
-        kind (str): ``"flat"``, ``"vertex"``, ``"texture"`` or ``"procedural"``.
+        kind (str): ``"flat"``, ``"vertex"``, ``"texture"``, ``"procedural"`` or ``"gradient"``.
         color (ndarray, optional): ``[3]`` uint8, for ``"flat"``.
         face_colors (ndarray, optional): ``[F, 3, 3]`` uint8 colour of each face's three
             vertices, for ``"vertex"``.
@@ -36,12 +37,16 @@ class Appearance:
         face_uv (ndarray, optional): ``[F, 3, 2]`` float32 UV of each face's three vertices,
             for ``"texture"``; ``(0, 0)`` is the image's bottom-left corner (OBJ convention).
         face_points (ndarray, optional): ``[F, 3, 3]`` float32 object-frame position (metres)
-            of each face's three vertices, for ``"procedural"``.
+            of each face's three vertices, for ``"procedural"`` and ``"gradient"``.
         wave_vectors (ndarray, optional): ``[K, 3]`` float32 spatial frequencies (cycles per
             metre) of the pattern's cosines, for ``"procedural"``.
         phases (ndarray, optional): ``[K]`` float32 phases of those cosines (radians).
         palette (ndarray, optional): ``[2, 3]`` uint8 dark and light colour the pattern
             blends, for ``"procedural"``.
+        color_matrix (ndarray, optional): ``[3, 3]`` float32, RGB change per metre of
+            object-frame position, for ``"gradient"``.
+        color_offset (ndarray, optional): ``[3]`` float32 RGB at the object-frame origin, for
+            ``"gradient"``.
     """
 
     kind: str
@@ -53,6 +58,8 @@ class Appearance:
     wave_vectors: Optional[np.ndarray] = None
     phases: Optional[np.ndarray] = None
     palette: Optional[np.ndarray] = None
+    color_matrix: Optional[np.ndarray] = None
+    color_offset: Optional[np.ndarray] = None
 
     @classmethod
     def flat(cls, color) -> "Appearance":
@@ -110,6 +117,43 @@ class Appearance:
             palette=np.round(palette).astype(np.uint8),
         )
 
+    @classmethod
+    def gradient(cls, face_points: np.ndarray, color, *, seed: int, bounds: np.ndarray, strength: float = 0.7) -> "Appearance":
+        """Colour as a seeded affine function of the object-frame position: every point of the
+        surface has its own colour, which changes slowly and never repeats.
+
+        The three colour channels follow three object-frame axes, in a seeded order and sign,
+        each spanning its full range over the object's bounding box; ``strength`` of that ramp
+        is blended with ``color`` (``1 - strength``), so the hue still leans to the class.
+        Lambert shading scales the colour, but the ratios between channels, and so the
+        position, survive it.
+
+        Args:
+            face_points (ndarray): ``[F, 3, 3]`` object-frame vertex positions of each face, metres.
+            color: the object's RGB colour (3 uint8).
+            seed (int): the axis order and signs' seed, e.g. the object id.
+            bounds (ndarray): ``[2, 3]`` the object's bounding box (min and max corner), metres.
+            strength (float): weight of the positional ramp, in ``(0, 1]``.
+        """
+        face_points = np.asarray(face_points, dtype=np.float32)
+        if face_points.ndim != 3 or face_points.shape[1:] != (3, 3):
+            raise ValueError(f"face_points must be [F, 3, 3], got shape {face_points.shape}")
+        low, high = np.asarray(bounds, dtype=np.float64).reshape(2, 3)
+        if not (high > low).all() or not 0 < strength <= 1:
+            raise ValueError(f"bounds must be [min, max] with max > min and 0 < strength <= 1, got {bounds}, {strength}")
+        rng = np.random.default_rng(seed)
+        # channel k ramps from 0 to 1 along axis order[k] (or back, by its sign) over the box
+        axes = np.eye(3)[rng.permutation(3)] * rng.choice((-1.0, 1.0), 3)[:, None]
+        ramp = axes / (high - low)[None]
+        base = np.asarray(color, dtype=np.float64).reshape(3) / 255.0
+        offset = (1 - strength) * base + strength * (0.5 - ramp @ ((low + high) / 2))
+        return cls(
+            "gradient",
+            face_points=face_points,
+            color_matrix=(strength * ramp).astype(np.float32),
+            color_offset=offset.astype(np.float32),
+        )
+
     def albedo(self, face_index: np.ndarray, barycentrics: np.ndarray) -> np.ndarray:
         """Surface colour at hit points.
 
@@ -127,6 +171,9 @@ class Appearance:
             return np.einsum("mk,mkc->mc", barycentrics, corners) / 255.0
         if self.kind == "procedural":
             return self.pattern_color(np.einsum("mk,mkc->mc", barycentrics, self.face_points[face_index]))
+        if self.kind == "gradient":
+            points = np.einsum("mk,mkc->mc", barycentrics, self.face_points[face_index])
+            return np.clip(self.color_offset + points @ self.color_matrix.T, 0.0, 1.0)
         uv = np.einsum("mk,mkc->mc", barycentrics, self.face_uv[face_index])
         height, width = self.texture.shape[:2]
         # nearest texel, wrapping like a repeating texture
