@@ -13,6 +13,7 @@ from uni6d_tv.synth.bop_writer import write_models
 from uni6d_tv.synth.objects import (
     YCBV_OBJECT_NAMES,
     YCBV_SYMMETRIC_NAMES,
+    GRADIENT_STRENGTH,
     default_objects,
     gradient_appearance,
     load_models_dir,
@@ -245,7 +246,7 @@ def test_gradient_colour_is_an_invertible_affine_map_of_the_position():
         np.testing.assert_allclose(recovered, points, atol=1e-5)
         corners = trimesh.bounds.corners(obj.mesh.bounds)
         span = np.ptp(corners @ appearance.color_matrix.T, axis=0)
-        np.testing.assert_allclose(span, 0.7, atol=1e-6)  # the default strength
+        np.testing.assert_allclose(span, GRADIENT_STRENGTH, atol=1e-6)
         for entry in obj.symmetries.get("symmetries_continuous", []):  # a symmetric shape turned looks different
             R = trimesh.transformations.rotation_matrix(np.pi, entry["axis"])[:3, :3]
             moved = np.clip(appearance.color_offset + points @ R.T @ appearance.color_matrix.T, 0, 1)
@@ -255,7 +256,7 @@ def test_gradient_colour_is_an_invertible_affine_map_of_the_position():
     with pytest.raises(ValueError, match="texture must be one of"):
         procedural_objects(texture="stripes")
     with pytest.raises(ValueError, match="bounds"):
-        Appearance.gradient(np.asarray(box.triangles), (10, 20, 30), seed=0, bounds=np.zeros((2, 3)))
+        Appearance.gradient(np.asarray(box.triangles), (10, 20, 30), seed=0, bounds=np.zeros((2, 3)), strength=0.5)
 
 
 def test_backgrounds_are_checked_and_unlike_the_patterns():

@@ -72,11 +72,12 @@ class DemoSettings:
         num_train (int): training images.
         num_test (int): held-out evaluation images.
         objects_per_image (tuple[int, int]): inclusive range of objects per image.
-        pattern_cycles (float, optional): periods of the objects' procedural pattern over their size; None
-            is the synth's default, ``synth.objects.PATTERN_CYCLES``
+        pattern_cycles (float, optional): with ``texture="pattern"``, periods of the objects'
+            pattern over their size; None is the synth's default, ``synth.objects.PATTERN_CYCLES``
             (:meth:`~uni6d_tv.synth.shading.Appearance.procedural`).
-        texture (str): what the untextured objects are painted with, ``"pattern"`` or
-            ``"gradient"`` (:data:`~uni6d_tv.synth.objects.TEXTURES`).
+        texture (str): what the untextured objects are painted with, ``"gradient"`` (colour
+            tells the object-frame position, so the rotation can be seen) or ``"pattern"`` (the
+            0.3.0 two-tone pattern) (:data:`~uni6d_tv.synth.objects.TEXTURES`).
         background (str): the scenes' background, a key of
             :data:`~uni6d_tv.synth.shading.BACKGROUNDS`.
         epochs (int): training epochs.
@@ -111,7 +112,7 @@ class DemoSettings:
     num_test: int = 40
     objects_per_image: Tuple[int, int] = (2, 4)
     pattern_cycles: Optional[float] = None
-    texture: str = "pattern"
+    texture: str = "gradient"
     background: str = "desaturated"
     epochs: int = 12
     batch_size: int = 4

@@ -48,6 +48,7 @@ __all__ = [
     "flat_color",
     "pattern_appearance",
     "gradient_appearance",
+    "GRADIENT_STRENGTH",
     "TEXTURES",
 ]
 
@@ -66,6 +67,11 @@ YCBV_SYMMETRIC_NAMES = tuple(YCBV_CLASSES[i - 1] for i in YCBV_SYMMETRIC_IDS)
 
 #: Periods of the procedural pattern's cosines over an object's size (measured in BENCHMARKS.md).
 PATTERN_CYCLES = 2.0
+
+#: Weight of the positional colour ramp of :func:`gradient_appearance` against the class colour:
+#: 0.7 made the objects hard to tell apart at the quick demo's budget (bbox mAP 13.4), 0.35
+#: did not (42.7; BENCHMARKS.md).
+GRADIENT_STRENGTH = 0.35
 
 #: What untextured built-in objects are painted with: ``"pattern"`` (:func:`pattern_appearance`)
 #: or ``"gradient"`` (:func:`gradient_appearance`).
@@ -135,11 +141,13 @@ def pattern_appearance(mesh: trimesh.Trimesh, obj_id: int, cycles: float = PATTE
     return Appearance.procedural(np.asarray(mesh.triangles), flat_color(obj_id), seed=obj_id, size=size, cycles=cycles)
 
 
-def gradient_appearance(mesh: trimesh.Trimesh, obj_id: int) -> Appearance:
+def gradient_appearance(mesh: trimesh.Trimesh, obj_id: int, strength: float = GRADIENT_STRENGTH) -> Appearance:
     """The colour gradient of an untextured object: each channel ramps along one axis of its
     bounding box, in an order and sign seeded by ``obj_id``, blended with its :func:`flat_color`
     (:meth:`~uni6d_tv.synth.shading.Appearance.gradient`)."""
-    return Appearance.gradient(np.asarray(mesh.triangles), flat_color(obj_id), seed=obj_id, bounds=mesh.bounds)
+    return Appearance.gradient(
+        np.asarray(mesh.triangles), flat_color(obj_id), seed=obj_id, bounds=mesh.bounds, strength=strength
+    )
 
 
 def _painted(mesh: trimesh.Trimesh, obj_id: int, texture: str, pattern_cycles: float) -> Appearance:

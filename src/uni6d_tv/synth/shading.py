@@ -118,7 +118,9 @@ class Appearance:
         )
 
     @classmethod
-    def gradient(cls, face_points: np.ndarray, color, *, seed: int, bounds: np.ndarray, strength: float = 0.7) -> "Appearance":
+    def gradient(
+        cls, face_points: np.ndarray, color, *, seed: int, bounds: np.ndarray, strength: float
+    ) -> "Appearance":
         """Colour as a seeded affine function of the object-frame position: every point of the
         surface has its own colour, which changes slowly and never repeats.
 
@@ -140,7 +142,9 @@ class Appearance:
             raise ValueError(f"face_points must be [F, 3, 3], got shape {face_points.shape}")
         low, high = np.asarray(bounds, dtype=np.float64).reshape(2, 3)
         if not (high > low).all() or not 0 < strength <= 1:
-            raise ValueError(f"bounds must be [min, max] with max > min and 0 < strength <= 1, got {bounds}, {strength}")
+            raise ValueError(
+                f"bounds must be [min, max] with max > min and 0 < strength <= 1, got {bounds}, {strength}"
+            )
         rng = np.random.default_rng(seed)
         # channel k ramps from 0 to 1 along axis order[k] (or back, by its sign) over the box
         axes = np.eye(3)[rng.permutation(3)] * rng.choice((-1.0, 1.0), 3)[:, None]
