@@ -25,9 +25,12 @@ class DemoSettings:
         num_train (int): training images.
         num_test (int): held-out evaluation images.
         objects_per_image (tuple[int, int]): inclusive range of objects per image.
-        pattern_cycles (float, optional): periods of the objects' procedural pattern over their size; None
-            is the synth's default, ``synth.objects.PATTERN_CYCLES``
+        pattern_cycles (float, optional): with ``texture="pattern"``, periods of the objects'
+            pattern over their size; None is the synth's default, ``synth.objects.PATTERN_CYCLES``
             (:meth:`~uni6d_tv.synth.shading.Appearance.procedural`).
+        texture (str): what the untextured objects are painted with, ``"gradient"`` (colour
+            tells the object-frame position, so the rotation can be seen) or ``"pattern"`` (the
+            0.3.0 two-tone pattern) (:data:`~uni6d_tv.synth.objects.TEXTURES`).
         background (str): the scenes' background, a key of
             :data:`~uni6d_tv.synth.shading.BACKGROUNDS`.
         epochs (int): training epochs.
@@ -39,6 +42,7 @@ class DemoSettings:
         rt_weight_milestones (tuple[float, ...]): epochs at which each ``rt_weights`` value starts;
             as in the paper's recipe, λ0 rises only when the learning rate drops (raised at
             the full rate, it set the RT head back: measured in BENCHMARKS.md).
+        abc_weight (float): λ1, the weight of ``loss_abc`` (an L1 in metres).
         grad_clip_norm (float): gradient-norm clip, for a stable start from random weights.
         num_model_points (int): model points per class in ``loss_rt``.
         rpn_pre_nms_top_n (tuple[int, int]): RPN proposals kept before NMS (train, test).
@@ -61,6 +65,7 @@ class DemoSettings:
     num_test: int = 40
     objects_per_image: Tuple[int, int] = (2, 4)
     pattern_cycles: Optional[float] = None
+    texture: str = "gradient"
     background: str = "desaturated"
     epochs: int = 12
     batch_size: int = 4
@@ -69,6 +74,7 @@ class DemoSettings:
     lr_milestones: Tuple[float, ...] = (9,)
     rt_weights: Tuple[float, ...] = (1.0, 5.0)
     rt_weight_milestones: Tuple[float, ...] = (0, 9)
+    abc_weight: float = 1.0
     grad_clip_norm: float = 10.0
     num_model_points: int = 256
     rpn_pre_nms_top_n: Tuple[int, int] = (300, 150)
