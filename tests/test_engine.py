@@ -16,6 +16,7 @@ from uni6d_tv.engine import (
     SeededDataset,
     TrainConfig,
     build_lr_scheduler,
+    build_optimizer,
     check_writable_dir,
     load_checkpoint,
     rt_weight_at,
@@ -62,6 +63,7 @@ def test_config_round_trips_through_json(tmp_path):
         ({"device": "tpu"}, "device"),
         ({"max_iters": 0}, "max_iters"),
         ({"grad_clip_norm": 0.0}, "grad_clip_norm"),
+        ({"optimizer": "adam"}, "optimizer must be one of"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, message):
@@ -72,6 +74,21 @@ def test_config_rejects_bad_values(kwargs, message):
 def test_config_rejects_unknown_fields():
     with pytest.raises(ValueError, match="unknown TrainConfig fields \\['learning_rate'\\]"):
         TrainConfig.from_dict({"learning_rate": 0.1})
+
+
+def test_optimizer_is_the_configured_one_at_the_configured_rate():
+    params = [torch.nn.Parameter(torch.ones(3))]
+    sgd = build_optimizer(params, TrainConfig())
+    assert type(sgd) is torch.optim.SGD
+    assert sgd.defaults["momentum"] == 0.9 and sgd.defaults["weight_decay"] == 1e-4 and sgd.defaults["lr"] == 0.0075
+    adamw = build_optimizer(params, TrainConfig(optimizer="adamw", lr=1e-3, weight_decay=0.05))
+    assert type(adamw) is torch.optim.AdamW
+    assert adamw.defaults["lr"] == 1e-3 and adamw.defaults["weight_decay"] == 0.05
+    # the schedule drives either one
+    scheduler = build_lr_scheduler(adamw, TrainConfig(optimizer="adamw", lr=1e-3, warmup_epochs=0, epochs=2, schedule_epochs=2, lr_milestones=(1,)), 1)
+    adamw.step()
+    scheduler.step()
+    assert adamw.param_groups[0]["lr"] == pytest.approx(1e-4)
 
 
 # --- schedules ---------------------------------------------------------------------------------

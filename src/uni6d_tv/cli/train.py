@@ -28,7 +28,7 @@ rebuild the model from it alone.
 # training frames whose depth statistics normalise the network input
 _STATISTICS_FRAMES = 16
 _CONFIG_OPTIONS = {
-    "epochs": int, "batch_size": int, "workers": int, "lr": float, "momentum": float,
+    "epochs": int, "batch_size": int, "workers": int, "optimizer": str, "lr": float, "momentum": float,
     "weight_decay": float, "warmup_epochs": float, "warmup_factor": float, "lr_gamma": float,
     "schedule_epochs": int, "aspect_ratio_group_factor": int, "grad_clip_norm": float, "seed": int,
     "device": str, "checkpoint_every_iters": int, "eval_every_epochs": int, "log_every_iters": int,
@@ -43,7 +43,7 @@ _MODEL_OPTIONS = (
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``train`` command to ``uni6d``'s sub-parsers."""
-    from ..engine.config import TrainConfig
+    from ..engine.config import OPTIMIZERS, TrainConfig
 
     defaults = TrainConfig()
     parser = add_command_parser(
@@ -83,6 +83,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     recipe.add_argument("--epochs", type=int, help=f"default {defaults.epochs}")
     recipe.add_argument("--batch-size", type=int, help=f"images per batch and process (default {defaults.batch_size})")
+    recipe.add_argument("--optimizer", choices=OPTIMIZERS, help=f"default {defaults.optimizer} (the paper's)")
     recipe.add_argument("--lr", type=float, help=f"default {defaults.lr}")
     recipe.add_argument("--momentum", type=float, help=f"default {defaults.momentum}")
     recipe.add_argument("--weight-decay", type=float, help=f"default {defaults.weight_decay}")

@@ -236,6 +236,7 @@ def run_demo(
     config = TrainConfig(
         epochs=settings.epochs,
         batch_size=settings.batch_size,
+        optimizer=settings.optimizer,
         lr=settings.lr,
         warmup_epochs=settings.warmup_epochs,
         lr_milestones=settings.lr_milestones,

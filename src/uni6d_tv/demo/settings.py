@@ -35,7 +35,8 @@ class DemoSettings:
             :data:`~uni6d_tv.synth.shading.BACKGROUNDS`.
         epochs (int): training epochs.
         batch_size (int): images per training step.
-        lr (float): peak SGD learning rate.
+        optimizer (str): ``"sgd"`` or ``"adamw"`` (:data:`~uni6d_tv.engine.config.OPTIMIZERS`).
+        lr (float): peak learning rate.
         warmup_epochs (float): linear warm-up, epochs.
         lr_milestones (tuple[float, ...]): epochs at which the learning rate drops ×0.1.
         rt_weights (tuple[float, ...]): λ0, the RT-loss weight, from each of ``rt_weight_milestones``.
@@ -69,6 +70,7 @@ class DemoSettings:
     background: str = "desaturated"
     epochs: int = 12
     batch_size: int = 4
+    optimizer: str = "sgd"
     lr: float = 0.02
     warmup_epochs: float = 1.0
     lr_milestones: Tuple[float, ...] = (9,)

@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     from .data import GroupedBatchSampler, SeededDataset, collate_fn
     from .evaluate import EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
-    from .schedule import build_lr_scheduler, rt_weight_at
+    from .schedule import build_lr_scheduler, build_optimizer, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
 
 __all__ = [
@@ -64,6 +64,7 @@ __all__ = [
     "SeededDataset",
     "GroupedBatchSampler",
     "build_lr_scheduler",
+    "build_optimizer",
     "rt_weight_at",
     "evaluate",
     "fit_evaluator",

@@ -7,7 +7,10 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Union
 
-__all__ = ["TrainConfig"]
+__all__ = ["TrainConfig", "OPTIMIZERS"]
+
+#: The optimisers :class:`TrainConfig` can name.
+OPTIMIZERS = ("sgd", "adamw")
 
 
 @dataclass
@@ -28,9 +31,11 @@ class TrainConfig:
         epochs (int): number of training epochs.
         batch_size (int): images per batch and per process.
         workers (int): DataLoader worker processes (0 loads in the main process).
+        optimizer (str): ``"sgd"`` (the paper's: SGD with ``momentum``) or ``"adamw"``
+            (``torch.optim.AdamW``, which ignores ``momentum``).
         lr (float): peak learning rate for the whole batch (after warm-up).
         momentum (float): SGD momentum.
-        weight_decay (float): SGD weight decay.
+        weight_decay (float): weight decay (decoupled for AdamW).
         warmup_epochs (float): length of the linear warm-up, stepped per iteration.
         warmup_factor (float): learning-rate factor at the first iteration of the warm-up.
         lr_milestones (tuple[float, ...]): epochs at which the learning rate is multiplied by
@@ -67,6 +72,7 @@ class TrainConfig:
     epochs: int = 40
     batch_size: int = 2
     workers: int = 0
+    optimizer: str = "sgd"
     lr: float = 0.0075
     momentum: float = 0.9
     weight_decay: float = 1e-4
@@ -118,6 +124,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.max_iters must be None or a positive integer, got {self.max_iters!r}")
         if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
             raise ValueError(f"TrainConfig.grad_clip_norm must be None or positive, got {self.grad_clip_norm}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"TrainConfig.optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if not self.lr > 0:
             raise ValueError(f"TrainConfig.lr must be positive, got {self.lr}")
         if self.warmup_epochs < 0 or not 0 < self.warmup_factor <= 1:

@@ -1,4 +1,4 @@
-"""The learning-rate schedule (per-iteration warm-up, then steps) and the λ0 schedule."""
+"""The optimiser, the learning-rate schedule (per-iteration warm-up, then steps) and the λ0 schedule."""
 
 from __future__ import annotations
 
@@ -11,7 +11,19 @@ from torch.optim.lr_scheduler import ChainedScheduler, LinearLR, LRScheduler, Mu
 
 from .config import TrainConfig
 
-__all__ = ["scaled_epoch", "lr_milestone_iters", "warmup_iters", "build_lr_scheduler", "rt_weight_at"]
+__all__ = ["build_optimizer", "scaled_epoch", "lr_milestone_iters", "warmup_iters", "build_lr_scheduler", "rt_weight_at"]
+
+
+def build_optimizer(params, config: TrainConfig) -> torch.optim.Optimizer:
+    """The optimiser ``config.optimizer`` names, over ``params``, at ``config.lr``.
+
+    Args:
+        params (iterable of Parameter): the trainable parameters.
+        config (TrainConfig): ``optimizer``, ``lr``, ``momentum`` (SGD only), ``weight_decay``.
+    """
+    if config.optimizer == "adamw":
+        return torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
+    return torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
 
 
 def scaled_epoch(epoch: float, config: TrainConfig) -> float:

@@ -43,7 +43,7 @@ from .config import TrainConfig
 from .data import SeededDataset, aspect_ratio_groups, build_train_loader
 from .device import to_device
 from .run_lock import run_lock
-from .schedule import build_lr_scheduler, rt_weight_at
+from .schedule import build_lr_scheduler, build_optimizer, rt_weight_at
 
 __all__ = ["DistributedContext", "FitResult", "train_one_epoch", "fit", "CHECKPOINT_NAME", "LOG_NAME"]
 
@@ -421,7 +421,7 @@ class _Trainer:
                 find_unused_parameters=config.find_unused_parameters,
             )
         params = [p for p in model.parameters() if p.requires_grad]
-        self.optimizer = torch.optim.SGD(params, lr=config.lr, momentum=config.momentum, weight_decay=config.weight_decay)
+        self.optimizer = build_optimizer(params, config)
         self.seeded = SeededDataset(train_dataset, config.seed)
         self.group_ids = (
             aspect_ratio_groups(train_dataset, config.aspect_ratio_group_factor)
