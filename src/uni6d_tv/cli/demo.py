@@ -15,7 +15,7 @@ __all__ = ["add_parser", "settings_from_args", "run"]
 
 _EXAMPLES = """\
 examples:
-  uni6d demo                      # longer: 33 minutes measured with 1 thread beside other jobs
+  uni6d demo                      # longer: 34 minutes measured with 1 thread
   uni6d demo --quick              # about 6.5 minutes, a smaller run
   uni6d demo --out runs/demo --seed 1 --overwrite
 
