@@ -9,7 +9,8 @@ from typing import Any, Dict, List
 import torch
 from torch import Tensor, nn
 
-from ..engine.evaluate import DatasetClasses, EvaluationResult, PredictedBatch, evaluate, pose_evaluator
+from ..datasets.classes import DatasetClasses
+from ..engine.evaluate import EvaluationResult, PredictedBatch, evaluate, pose_evaluator
 from ..metrics import BopScorer, load_bop_images
 from ..overlay import intrinsics_from_frame
 from .baseline import MeanPoseBaseline
