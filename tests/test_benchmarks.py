@@ -66,6 +66,15 @@ def test_bench_train_prints_step_ratio(capsys):
     assert re.search(r"ratio Uni6D / stock \(medians\): \d+\.\d{3}", out)
 
 
+def test_bench_demo_step_prints_each_width_against_256(capsys):
+    import bench_demo_step
+
+    bench_demo_step.main(["--batches", "1", "--repeats", "1", "--warmup", "0", "--widths", "32", "--threads", "1"])
+    out = capsys.readouterr().out
+    assert re.search(r"fpn 256 +median +\d+\.\d ms/step .* ratio to fpn 256: 1\.000", out)
+    assert re.search(r"fpn 32 +median +\d+\.\d ms/step .* ratio to fpn 256: \d+\.\d{3}", out)
+
+
 @needs_ycbv
 def test_ablation_caches_a_run_and_prints_the_tables(tmp_path, capsys):
     import ablation

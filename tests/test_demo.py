@@ -145,8 +145,11 @@ def _args(**overrides):
 def test_settings_from_args():
     assert settings_from_args(_args()) == DemoSettings.full()
     assert settings_from_args(_args(quick=True)) == DemoSettings.quick()
-    tuned = settings_from_args(_args(quick=True, settings='{"num_train": 7}', workers=1))
-    assert (tuned.num_train, tuned.workers, tuned.epochs) == (7, 1, DemoSettings.quick().epochs)
+    assert DemoSettings.quick().workers == 1  # the demo's data is made in this process
+    tuned = settings_from_args(_args(quick=True, settings='{"num_train": 7}', workers=2))
+    assert (tuned.num_train, tuned.workers, tuned.epochs) == (7, 2, DemoSettings.quick().epochs)
+    with pytest.raises(ValueError, match="workers must be an integer >= 1"):
+        DemoSettings(workers=0)
     with pytest.raises(ValueError, match="unknown demo settings"):
         settings_from_args(_args(settings='{"num_trains": 7}'))
     with pytest.raises(ValueError, match="not valid JSON"):

@@ -204,6 +204,8 @@ def test_a_valid_sample_still_trains(model, sample):
         (dict(rpn_bg_iou_thresh=0.9), ValueError, "rpn_bg_iou_thresh=0.9 must not exceed rpn_fg_iou_thresh=0.7"),
         (dict(num_classes=1.5), TypeError, "num_classes=1.5 must be an int"),
         (dict(return_obj_coords="yes"), TypeError, "return_obj_coords='yes' must be True or False"),
+        (dict(fpn_channels=10**6), ValueError, r"fpn_channels=1000000 is out of range"),
+        (dict(abc_input_colour=1.0), TypeError, "abc_input_colour=1.0 must be True or False"),
         (dict(representation_sise=64), ValueError, r"takes no argument\(s\) \['representation_sise'\]"),
     ],
 )

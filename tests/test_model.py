@@ -20,6 +20,8 @@ from conftest import FEW_PROPOSALS, Primitive, make_scene
 from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig
 from uni6d_tv.geometry import quaternion_to_rotation_matrix
 from uni6d_tv.models import Uni6D, uni6d_resnet18_fpn, uni6d_resnet50_fpn
+from uni6d_tv.engine.checkpoint import load_state
+from uni6d_tv.models.roi_heads import _pool_input
 from uni6d_tv.tv_tensors import RGBDFrame
 
 # --- synthetic scenes --------------------------------------------------------------------------
@@ -247,6 +249,62 @@ def test_abc_head_trains_on_a_subset_of_positive_rois(batch, per_image):
     assert torch.isfinite(losses["loss_abc"]) and losses["loss_abc"] > 0
     assert seen["mask"] > len(frames)  # several positive RoIs per image
     assert seen["abc"] == (len(frames) if per_image == 1 else seen["mask"])
+
+
+def test_abc_head_reads_the_roi_aligned_colour(batch):
+    """With abc_input_colour the abc head's input is the pooled features and, after them, the
+    network input's RGB RoI-aligned on the same boxes; its filters on the colour train."""
+    frames, targets = batch
+    model = small_model(abc_input_colour=True, return_obj_coords=True)
+    heads = model.roi_heads
+    width = model.backbone.out_channels
+    assert heads.abc_input_channels == [0, 1, 2]
+    assert heads.abc_head[0][0].in_channels == width + 3 and heads.mask_head[0][0].in_channels == width
+    seen = {}
+    heads.abc_head.register_forward_hook(lambda m, args, out: seen.update(abc=args[0]))
+    model.train()
+    losses = model(frames, targets)
+    assert torch.isfinite(losses["loss_abc"]) and losses["loss_abc"] > 0
+    sum(losses.values()).backward()
+    assert heads.abc_head[0][0].weight.grad[:, width:].abs().sum() > 0
+    model.zero_grad()
+    model.eval()
+    with torch.no_grad():
+        detections = model(frames[:1])[0]
+        network_input = model.transform(frames[:1])[0].tensors
+    assert len(detections["boxes"]) > 0 and detections["obj_coords"].shape[1:] == (3, 14, 14)
+    expected = _pool_input(network_input, [0, 1, 2], [detections["boxes"]], 14, "test")
+    torch.testing.assert_close(seen["abc"][:, width:], expected)
+
+
+def test_abc_input_colour_needs_the_network_input(batch):
+    frames, _ = batch
+    model = small_model(abc_input_colour=True, return_obj_coords=True, rt_input_geometry=False)
+    images, _ = model.transform(frames, None)
+    features = model.backbone(images.tensors)
+    model.eval()
+    proposals, _ = model.rpn(images, features)
+    with pytest.raises(ValueError, match="the abc head reads network input channels"):
+        model.roi_heads(features, proposals, images.image_sizes)
+
+
+def test_fpn_channels_set_the_width_of_every_head():
+    model = small_model(fpn_channels=48)
+    heads = model.roi_heads
+    assert model.backbone.out_channels == 48
+    assert {block[0].out_channels for block in model.backbone.fpn.layer_blocks} == {48}
+    assert model.rpn.head.conv[0][0].in_channels == 48
+    assert heads.box_head.fc6.in_features == 48 * 7 * 7
+    assert heads.mask_head[0][0].in_channels == heads.abc_head[0][0].in_channels == 48
+    assert heads.rt_head.fc6.in_features == (48 + len(heads.rt_input_channels)) * 7 * 7
+    # torchvision's freezing is kept: without weights every layer trains
+    assert all(p.requires_grad for p in model.backbone.body.parameters())
+    with pytest.raises(ValueError, match="fpn_channels must be a positive integer"):
+        small_model(fpn_channels=0)
+    # a checkpoint records the width through its spec; weights of another width are refused
+    small_model(seed=1, fpn_channels=48).load_state_dict(model.state_dict())
+    with pytest.raises(ValueError, match="do not fit"):
+        load_state(small_model(), model.state_dict(), source="a 48-channel checkpoint")
 
 
 def test_abc_rois_per_image_validated():

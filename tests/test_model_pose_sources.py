@@ -109,7 +109,7 @@ def test_no_detections_give_empty_poses_from_every_source(frames):
 
 
 def test_default_pose_source_is_the_measured_one_where_the_model_can_fit(model):
-    assert DEFAULT_POSE_SOURCE == "rt+icp" and model.pose_source == DEFAULT_POSE_SOURCE
+    assert DEFAULT_POSE_SOURCE == "abc+icp" and model.pose_source == DEFAULT_POSE_SOURCE
     assert small_model(channels="rgbd+uv").pose_source == "rt"  # no camera points to fit to
     assert small_model(object_points=None).pose_source == "rt"  # no model points for ICP
     model.pose_source = "abc"

@@ -21,6 +21,22 @@ def test_synth_command_writes_a_dataset(tmp_path, capsys):
     assert (info["width"], info["height"], info["seed"]) == (48, 36, 4)
 
 
+def test_synth_texture_changes_the_colours_only(tmp_path, capsys):
+    """``--texture gradient`` paints the same scenes (same depth, same poses) another way."""
+    files = {}
+    for texture in ("pattern", "gradient"):
+        out = tmp_path / texture
+        argv = ["synth", "--out", str(out), "--num-images", "1", "--size", "48x36", "--workers", "1",
+                "--obj-ids", "2", "--objects-per-image", "1", "1", "--texture", texture, "--no-progress"]  # fmt: skip
+        assert main(argv) == 0
+        scene = out / "train_synt" / "000000"
+        files[texture] = {name: (scene / name / "000000.png").read_bytes() for name in ("rgb", "depth")}
+        files[texture]["gt"] = (scene / "scene_gt.json").read_text()
+    assert files["pattern"]["depth"] == files["gradient"]["depth"]
+    assert files["pattern"]["gt"] == files["gradient"]["gt"]
+    assert files["pattern"]["rgb"] != files["gradient"]["rgb"]
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
@@ -30,6 +46,7 @@ def test_synth_command_writes_a_dataset(tmp_path, capsys):
         (["--size", "64x48", "--models", "{missing}"], "does not exist"),
         (["--size", "64x48", "--models", "{empty}"], "no meshes found"),
         (["--size", "64x48", "--obj-ids", "99"], "not built in"),
+        (["--size", "64x48", "--texture", "stripes"], "texture must be one of ['pattern', 'gradient']"),
     ],
 )
 def test_synth_bad_input(tmp_path, capsys, extra, message):

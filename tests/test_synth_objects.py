@@ -79,6 +79,11 @@ def test_mesh_folder_units(tmp_path):
     np.testing.assert_allclose(objects[1].mesh.bounds.mean(axis=0), [0.01, 0, 0], atol=1e-9)  # frame kept
     as_metres = load_models_dir(tmp_path / "cad", mesh_units="m", obj_ids=[2])
     np.testing.assert_allclose(as_metres[0].mesh.extents, [80.0, 50.0, 120.0])
+    assert {o.appearance.kind for o in objects} == {"procedural"}  # untextured: the pattern by default
+    painted = load_models_dir(tmp_path / "cad", texture="gradient")
+    assert {o.appearance.kind for o in painted} == {"gradient"}
+    with pytest.raises(ValueError, match="texture must be one of"):
+        load_models_dir(tmp_path / "cad", texture="stripes")
 
 
 def test_textured_obj_folder(tmp_path):

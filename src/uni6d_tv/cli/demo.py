@@ -39,7 +39,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--out", metavar="DIR", default="uni6d_demo", help="output folder (default ./uni6d_demo)")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same results (default 0)")
     parser.add_argument("--device", default="cpu", help="where to train: cpu (default), cuda, cuda:N")
-    parser.add_argument("--workers", type=int, default=None, help="data processes (default: all cores)")
+    parser.add_argument("--workers", type=int, default=None, help="data processes (default 1: this process)")
     parser.add_argument("--threads", type=positive_int, default=None,
                         help="torch threads (default: the cores other processes leave idle, at least 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace the outputs of an earlier demo in --out")

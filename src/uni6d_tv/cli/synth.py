@@ -56,6 +56,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--objects-per-image", type=positive_int, nargs=2, default=(3, 6), metavar=("MIN", "MAX"))
     parser.add_argument("--random-intrinsics", action="store_true", help="jitter focal length and principal point")
     parser.add_argument("--no-depth-noise", action="store_true", help="write noise-free sensor depth")
+    # the values are synth.objects.TEXTURES, checked there: the parser does not import the synth
+    parser.add_argument("--texture", default="pattern",
+                        help="paint for meshes without their own texture or colours: pattern (default), or gradient "
+                        "(colour tells the object-frame position, as in uni6d demo)")
     parser.add_argument("--texture-size", type=positive_int, default=1024,
                         help="downsample textures to at most this many pixels a side (default 1024)")
     parser.add_argument("--split", default="train_synt", help="split folder name (default train_synt)")
@@ -79,10 +83,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.models is not None:
         objects = load_models_dir(
-            args.models, mesh_units=args.mesh_units, texture_size=args.texture_size, obj_ids=args.obj_ids
-        )
+            args.models, mesh_units=args.mesh_units, texture_size=args.texture_size, obj_ids=args.obj_ids,
+            texture=args.texture,
+        )  # fmt: skip
     else:
-        objects = default_objects()
+        objects = default_objects(texture=args.texture)
         if args.obj_ids:
             known = {obj.obj_id: obj for obj in objects}
             missing = sorted(set(args.obj_ids) - set(known))

@@ -53,11 +53,18 @@ class DemoSettings:
         representation_size (int): FC width of the box and RT heads (the paper's 1024 costs
             CPU time that more steps use better).
         mask_head_layers (tuple[int, ...]): 3x3 convolution widths of the mask and abc heads.
+        fpn_channels (int): the FPN's width: 64, not torchvision's 256, trains a demo step 2.6x
+            faster on the CPU and scored within the seed-to-seed spread (BENCHMARKS.md, 0.5.0).
+        abc_input_colour (bool): the abc head also reads the RoI-aligned RGB input: on the
+            full demo at 12 epochs, ``abc+icp`` ADD(S) AUC 50.9 against 41.0 without
+            (BENCHMARKS.md, 0.5.0).
         eval_points (int): points per object the metrics evaluate ADD / ADD-S on.
         rotation_representation (str): the RT head's rotation output, ``"quaternion"`` (the
             paper's) or ``"6d"``.
         num_overlays (int): test images drawn as overlay PNGs.
-        workers (int, optional): processes for data generation and loading; default all cores.
+        workers (int): processes for data generation and loading; 1 (default) works in this
+            process, which at the demo's sizes is faster than starting workers (the quick demo's
+            data: 5 s against 12 s with 2 processes on 2 cores; BENCHMARKS.md).
     """
 
     objects: Tuple[str, ...] = DEMO_OBJECTS
@@ -68,14 +75,14 @@ class DemoSettings:
     pattern_cycles: Optional[float] = None
     texture: str = "gradient"
     background: str = "desaturated"
-    epochs: int = 12
+    epochs: int = 24
     batch_size: int = 4
     optimizer: str = "sgd"
     lr: float = 0.02
     warmup_epochs: float = 1.0
-    lr_milestones: Tuple[float, ...] = (9,)
+    lr_milestones: Tuple[float, ...] = (18,)
     rt_weights: Tuple[float, ...] = (1.0, 5.0)
-    rt_weight_milestones: Tuple[float, ...] = (0, 9)
+    rt_weight_milestones: Tuple[float, ...] = (0, 18)
     abc_weight: float = 1.0
     grad_clip_norm: float = 10.0
     num_model_points: int = 256
@@ -85,10 +92,12 @@ class DemoSettings:
     box_batch_size_per_image: int = 32
     representation_size: int = 256
     mask_head_layers: Tuple[int, ...] = (128, 128)
+    fpn_channels: int = 64
+    abc_input_colour: bool = True
     eval_points: int = 1000
     rotation_representation: str = "quaternion"
     num_overlays: int = 6
-    workers: Optional[int] = None
+    workers: int = 1
 
     def __post_init__(self):
         for name in ("image_size", "objects_per_image", "lr_milestones", "rt_weights", "rt_weight_milestones",
@@ -102,12 +111,12 @@ class DemoSettings:
             raise ValueError("DemoSettings.objects must name at least one object")
         if self.num_overlays < 0:
             raise ValueError(f"DemoSettings.num_overlays must be >= 0, got {self.num_overlays}")
-        if self.workers is not None and self.workers < 1:
-            raise ValueError(f"DemoSettings.workers must be None (all cores) or >= 1, got {self.workers}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"DemoSettings.workers must be an integer >= 1, got {self.workers!r}")
 
     @classmethod
     def full(cls) -> "DemoSettings":
-        """``uni6d demo``: 4 objects, 192x144 images, 320 training images, 12 epochs."""
+        """``uni6d demo``: 4 objects, 192x144 images, 320 training images, 24 epochs."""
         return cls()
 
     @classmethod

@@ -229,6 +229,8 @@ _KWARG_RANGES: Dict[str, Tuple[str, float, float]] = {
     "box_positive_fraction": _PROBABILITY,
     "return_obj_coords": ("bool", 0, 1),
     "rt_input_geometry": ("bool", 0, 1),
+    "abc_input_colour": ("bool", 0, 1),
+    "fpn_channels": ("int", 1, 4_096),
 }
 # kwargs whose None means "the default" (or "all", for abc_rois_per_image)
 _NONE_ALLOWED = {"num_classes", "abc_rois_per_image", "trainable_backbone_layers"}

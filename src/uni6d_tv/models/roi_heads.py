@@ -32,10 +32,11 @@ __all__ = ["DEFAULT_POSE_SOURCE", "POSE_SOURCES", "pose_output_keys", "loss_rt",
 _ABC_SOURCES = ("abc", "abc+icp", "auto")
 
 #: The pose source of a model built without one (where it has the xy channels and model
-#: points): on the demo's held-out images it took ADD-S < 2 cm from 10 % (RT head) to 62 %
-#: for 5 % more CPU time at 640x480 with 20 detections; "auto" scored higher still (71 %)
-#: for 23 % (BENCHMARKS.md).
-DEFAULT_POSE_SOURCE = "rt+icp"
+#: points): on the full demo's held-out objects it scored ADD(S) AUC 41.0 against the RT
+#: head's 17.5 and rt+icp's 20.5, with a mean rotation error of 77° against their 129-133°,
+#: and ADD-S AUC 78.7 against 72.3 / 78.3; "auto" has the best ADD-S (83.7) but picks by
+#: depth alone, which cannot tell a shape's look-alike rotations apart (BENCHMARKS.md, 0.5.0).
+DEFAULT_POSE_SOURCE = "abc+icp"
 
 # the fit's settings: on 30 % outliers IRLS matched the accuracy of RANSAC (64 hypotheses) in
 # half its time (measured for issue 10; RANSAC is the better one from about 50 % outliers)
@@ -203,6 +204,20 @@ def _channels(images: Tensor, channels: List[int]) -> Tensor:
     return images[:, channels]
 
 
+def _pool_input(network_input: Optional[Tensor], channels: List[int], boxes: List[Tensor], size: int, reader: str) -> Tensor:
+    """``[K, len(channels), size, size]``: network input channels RoI-aligned on a head's grid.
+
+    The RoI poolers' grid (sampling ratio 2) on the unscaled input, so each cell holds the
+    input's values there, and the geometry channels their original coordinates.
+    """
+    if network_input is None:
+        raise ValueError(
+            f"{reader} reads network input channels {channels}: pass network_input, the [B, C, H, W] batched "
+            "network input, to the RoI heads (Uni6D.forward does)"
+        )
+    return roi_align(_channels(network_input, channels), boxes, (size, size), 1.0, 2)
+
+
 def _select_class(per_class: Tensor, labels: Tensor) -> Tensor:
     """The prediction of each RoI's own class: ``[K, num_classes, ...]`` -> ``[K, ...]``."""
     return per_class[torch.arange(labels.shape[0], device=labels.device), labels]
@@ -284,6 +299,9 @@ class Uni6DRoIHeads(RoIHeads):
         rt_input_channels (sequence of int): network input channels that the RT head reads
             RoI-aligned next to the pooled features; :meth:`forward` then needs the batched
             network input (:class:`~uni6d_tv.models.Uni6D` passes it).
+        abc_input_channels (sequence of int): network input channels that the abc head reads
+            RoI-aligned on its grid next to the mask RoI-pooled features (its first
+            convolution then takes them too); :meth:`forward` then needs the network input.
         abc_rois_per_image (int, optional): in training, the abc head runs on at most this many
             of each image's positive RoIs, drawn at random; None runs it on all of them.
         pose_source (str, optional): one of :data:`POSE_SOURCES`, see above; None (default)
@@ -321,6 +339,7 @@ class Uni6DRoIHeads(RoIHeads):
         object_points: Optional[Tensor] = None,
         return_obj_coords: bool = False,
         rt_input_channels: Sequence[int] = (),
+        abc_input_channels: Sequence[int] = (),
         abc_rois_per_image: Optional[int] = None,
         pose_source: Optional[str] = None,
         return_pose_candidates: bool = False,
@@ -355,6 +374,7 @@ class Uni6DRoIHeads(RoIHeads):
             raise ValueError(f"abc_rois_per_image must be None (all positive RoIs) or >= 1, got {abc_rois_per_image}")
         self.abc_rois_per_image = abc_rois_per_image
         self.rt_input_channels = list(rt_input_channels)
+        self.abc_input_channels = list(abc_input_channels)
         self.register_buffer("symmetric", symmetric.to(torch.bool))
         self.register_buffer("object_points", object_points)
         self.point_channels = None if point_channels is None else [tuple(c) for c in point_channels]
@@ -462,7 +482,7 @@ class Uni6DRoIHeads(RoIHeads):
         losses.update(self._forward_pose(pose_pooled, rois, targets, result, network_input))
         fits_pose = not self.training and (self.pose_source != "rt" or self.return_pose_candidates)
         if self.training or self.return_obj_coords or (fits_pose and self._needs_abc()):
-            losses.update(self._forward_abc(mask_features, rois, targets, result))
+            losses.update(self._forward_abc(mask_features, rois, targets, result, network_input))
         if fits_pose:
             self._forward_pose_fit(rois, result, network_input, mask_features.shape[-1])
             if not self.return_obj_coords:
@@ -513,13 +533,7 @@ class Uni6DRoIHeads(RoIHeads):
         """The RT head on ``pooled``, ``[K, C, S, S]`` the box pooler's features of ``rois``."""
         labels = torch.cat(rois.labels)
         if self.rt_input_channels:
-            if network_input is None:
-                raise ValueError(
-                    f"the RT head reads network input channels {self.rt_input_channels}: pass network_input, the "
-                    "[B, C, H, W] batched network input, to the RoI heads (Uni6D.forward does)"
-                )
-            # the box pooler's grid (sampling_ratio 2), on the unscaled input
-            geometry = roi_align(_channels(network_input, self.rt_input_channels), rois.boxes, pooled.shape[-2:], 1.0, 2)
+            geometry = _pool_input(network_input, self.rt_input_channels, rois.boxes, pooled.shape[-1], "the RT head")
             pooled = torch.cat([pooled.flatten(1), geometry.flatten(1)], dim=1)
         pose_features = self.rt_head(pooled)
         rotation_params, translations = self.rt_predictor(pose_features)
@@ -639,12 +653,16 @@ class Uni6DRoIHeads(RoIHeads):
         rois: _RoIs,
         targets: Optional[List[Dict[str, Tensor]]],
         result: List[Dict[str, Tensor]],
+        network_input: Optional[Tensor],
     ) -> Dict[str, Tensor]:
         if self.training and self.abc_rois_per_image is not None:
             # an auxiliary loss: a random subset of the RoIs estimates it without bias, and the
             # head otherwise costs as much as a second mask head
             rows, rois = _sample_rois(rois, self.abc_rois_per_image)
             mask_features = mask_features[rows]
+        if self.abc_input_channels:
+            pixels = _pool_input(network_input, self.abc_input_channels, rois.boxes, mask_features.shape[-1], "the abc head")
+            mask_features = torch.cat([mask_features, pixels.to(mask_features)], dim=1)
         coords = _select_class(self.abc_predictor(self.abc_head(mask_features)), torch.cat(rois.labels))
         if self.training:
             gt_coords = [t["obj_coords"] for t in targets]

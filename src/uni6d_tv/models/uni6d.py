@@ -18,7 +18,7 @@ from torch import nn, Tensor
 from torchvision.models import resnet18, ResNet18_Weights, resnet50, ResNet50_Weights
 from torchvision.models._api import register_model, WeightsEnum
 from torchvision.models._utils import _ovewrite_value_param
-from torchvision.models.detection.backbone_utils import _resnet_fpn_extractor, _validate_trainable_layers
+from torchvision.models.detection.backbone_utils import BackboneWithFPN, _resnet_fpn_extractor, _validate_trainable_layers
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.ops import misc as misc_nn_ops
@@ -209,7 +209,7 @@ class Uni6D(MaskRCNN):
         return_obj_coords (bool): also run the abc head at inference.
         pose_source (str, optional): where inference poses come from (see above): ``"rt"``,
             ``"abc"``, ``"rt+icp"``, ``"abc+icp"`` or ``"auto"``. None (default) is
-            ``"rt+icp"`` (``uni6d_tv.models.DEFAULT_POSE_SOURCE``, chosen by measurement, see
+            ``"abc+icp"`` (``uni6d_tv.models.DEFAULT_POSE_SOURCE``, chosen by measurement, see
             BENCHMARKS.md) where the model has the ``xy`` channels and ``object_points``, else
             ``"rt"``; ``pose_source="rt"`` is the paper's path, with no post-processing.
         return_pose_candidates (bool): also return every pose source's candidate, so that one
@@ -221,13 +221,21 @@ class Uni6D(MaskRCNN):
         rt_predictor (nn.Module, optional): default :class:`~uni6d_tv.models.heads.RTPredictor`
             with ``representation_size`` inputs, regressing ``t`` around ``(0, 0,
             channels.depth_mean)`` in units of ``(xy_std, xy_std, depth_std)``.
-        abc_head (nn.Module, optional): default ``MaskRCNNHeads`` with ``mask_head_layers``.
+        abc_head (nn.Module, optional): default ``MaskRCNNHeads`` with ``mask_head_layers``, on
+            ``C`` channels, ``C + 3`` with ``abc_input_colour``.
         abc_predictor (nn.Module, optional): default :class:`~uni6d_tv.models.heads.ABCPredictor`.
         rt_input_geometry (bool): the RT head also reads the network input's non-colour
             channels (depth, UV, XY, PE, normals: whichever ``channels`` has), RoI-aligned on
             the same grid as the features. RoI-Align of the input keeps each cell's original
             coordinates exactly, which the FPN features carry only once trained; the RT head
             learns the translation far sooner (see BENCHMARKS.md). False gives the paper's head.
+        abc_input_colour (bool): the abc head also reads the network input's RGB channels,
+            RoI-aligned on its grid: each cell's own colour, which the pooled FPN features
+            carry only once trained. Where the surface colour tells the position on the
+            object it learns the coordinates sooner: on the full demo (12 epochs), the
+            ``abc+icp`` pose's ADD(S) AUC was 50.9 with it and 41.0 without, its mean
+            rotation error 61° against 77° (BENCHMARKS.md). False (default) gives the paper's
+            head.
         rotation_representation (str): the default RT predictor's rotation output:
             ``"quaternion"`` (the paper's) or ``"6d"`` (Zhou et al., CVPR 2019: two columns of
             ``R``, Gram-Schmidt-orthonormalised, continuous over all rotations).
@@ -261,6 +269,7 @@ class Uni6D(MaskRCNN):
         abc_head: Optional[nn.Module] = None,
         abc_predictor: Optional[nn.Module] = None,
         rt_input_geometry: bool = True,
+        abc_input_colour: bool = False,
         rotation_representation: str = "quaternion",
         abc_rois_per_image: Optional[int] = 32,
         representation_size: int = 1024,
@@ -312,6 +321,7 @@ class Uni6D(MaskRCNN):
 
         # every network input channel after RGB carries geometry
         geometry_channels = list(range(FRAME_LAYOUT.rgb.stop, channels.num_channels)) if rt_input_geometry else []
+        colour_channels = list(range(FRAME_LAYOUT.rgb.start, FRAME_LAYOUT.rgb.stop)) if abc_input_colour else []
         if rt_head is None:
             rt_head = TwoMLPHead((out_channels + len(geometry_channels)) * resolution**2, representation_size)
         if rt_predictor is None:
@@ -340,12 +350,15 @@ class Uni6D(MaskRCNN):
             base.mask_predictor,
             rt_head=rt_head,
             rt_predictor=rt_predictor,
-            abc_head=abc_head if abc_head is not None else MaskRCNNHeads(out_channels, mask_head_layers, 1),
+            abc_head=abc_head
+            if abc_head is not None
+            else MaskRCNNHeads(out_channels + len(colour_channels), mask_head_layers, 1),
             abc_predictor=abc_predictor if abc_predictor is not None else ABCPredictor(mask_head_layers[-1], num_classes),
             symmetric=_symmetric_mask(symmetric_classes, num_classes),
             object_points=points,
             return_obj_coords=return_obj_coords,
             rt_input_channels=geometry_channels,
+            abc_input_channels=colour_channels,
             abc_rois_per_image=abc_rois_per_image,
             pose_source=pose_source,
             return_pose_candidates=return_pose_candidates,
@@ -625,6 +638,7 @@ def _uni6d_resnet_fpn(
     num_classes: Optional[int],
     weights_backbone: Any,
     trainable_backbone_layers: Optional[int],
+    fpn_channels: int,
     kwargs: Dict[str, Any],
 ) -> Uni6D:
     weights = weights_enum.verify(weights)
@@ -644,7 +658,18 @@ def _uni6d_resnet_fpn(
         resnet.load_state_dict(_cached_state_dict(weights_backbone))
     channels = _as_channel_config(kwargs.pop("channels", None))
     _widen_first_conv(resnet, channels, pretrained=weights_backbone is not None)
+    if not isinstance(fpn_channels, int) or isinstance(fpn_channels, bool) or fpn_channels < 1:
+        raise ValueError(f"fpn_channels must be a positive integer (torchvision's FPN has 256), got {fpn_channels!r}")
     backbone = _resnet_fpn_extractor(resnet, trainable_backbone_layers)
+    if fpn_channels != backbone.out_channels:
+        # torchvision's extractor fixes 256 channels: the same layers and freezing, another width
+        backbone = BackboneWithFPN(
+            backbone.body,
+            backbone.body.return_layers,
+            [block[0].in_channels for block in backbone.fpn.inner_blocks],
+            fpn_channels,
+            extra_blocks=backbone.fpn.extra_blocks,
+        )
     # the extra input channels' filters are new, so conv1 trains even where torchvision freezes it
     backbone.body.conv1.requires_grad_(True)
     model = Uni6D(backbone, num_classes=num_classes, channels=channels, **kwargs)
@@ -681,6 +706,8 @@ _BUILDER_DOC = """Uni6D with a {arch}-FPN backbone, built like torchvision's ``m
             naming the path when the file is missing; None trains from scratch silently.
         trainable_backbone_layers (int, optional): layers to train from the last block, 0-5, as
             torchvision; default 3 with ImageNet weights, all 5 without (conv1 always trains).
+        fpn_channels (int): channels of the FPN's outputs, and so of every RoI head's input
+            (torchvision's and the paper's 256; the CPU demo's 128 halves its training step).
         **kwargs: :class:`Uni6D` parameters (``channels``, ``object_points``,
             ``symmetric_classes``, ``loss_weights``, ``min_size``, ...).
 
@@ -697,6 +724,7 @@ def uni6d_resnet50_fpn(
     num_classes: Optional[int] = None,
     weights_backbone: Union[ResNet50_Weights, str, None] = "cached",
     trainable_backbone_layers: Optional[int] = None,
+    fpn_channels: int = 256,
     **kwargs: Any,
 ) -> Uni6D:
     return _uni6d_resnet_fpn(
@@ -707,6 +735,7 @@ def uni6d_resnet50_fpn(
         num_classes,
         weights_backbone,
         trainable_backbone_layers,
+        fpn_channels,
         kwargs,
     )
 
@@ -719,6 +748,7 @@ def uni6d_resnet18_fpn(
     num_classes: Optional[int] = None,
     weights_backbone: Union[ResNet18_Weights, str, None] = "cached",
     trainable_backbone_layers: Optional[int] = None,
+    fpn_channels: int = 256,
     **kwargs: Any,
 ) -> Uni6D:
     return _uni6d_resnet_fpn(
@@ -729,6 +759,7 @@ def uni6d_resnet18_fpn(
         num_classes,
         weights_backbone,
         trainable_backbone_layers,
+        fpn_channels,
         kwargs,
     )
 
