@@ -122,7 +122,7 @@ class DemoSettings:
     @classmethod
     def quick(cls) -> "DemoSettings":
         """``uni6d demo --quick``: the same task with fewer images and epochs."""
-        return cls(num_train=96, num_test=24, epochs=8, lr_milestones=(6,), rt_weight_milestones=(0, 6), num_overlays=4)
+        return cls(num_train=96, num_test=24, epochs=9, lr_milestones=(7,), rt_weight_milestones=(0, 7), num_overlays=4)
 
     def to_dict(self) -> Dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
