@@ -219,12 +219,17 @@ def test_rt_head_reads_the_roi_aligned_input_geometry(batch):
     grad = model.roi_heads.rt_head.fc6.weight.grad
     assert grad[:, 256 * 49 :].abs().sum() > 0  # the geometry columns learn
     # the RoI heads on their own say what they miss
+    with pytest.raises(ValueError, match="network_input"):
+        _roi_heads_without_network_input(model, frames)
+
+
+def _roi_heads_without_network_input(model, frames):
+    """The RoI heads at inference, called as plain MaskRCNN calls them: without network_input."""
     images, _ = model.transform(frames, None)
     features = model.backbone(images.tensors)
     model.eval()
     proposals, _ = model.rpn(images, features)
-    with pytest.raises(ValueError, match="network_input"):
-        model.roi_heads(features, proposals, images.image_sizes)
+    return model.roi_heads(features, proposals, images.image_sizes)
 
 
 def test_paper_rt_head_without_input_geometry(batch):
@@ -280,12 +285,8 @@ def test_abc_head_reads_the_roi_aligned_colour(batch):
 def test_abc_input_colour_needs_the_network_input(batch):
     frames, _ = batch
     model = small_model(abc_input_colour=True, return_obj_coords=True, rt_input_geometry=False)
-    images, _ = model.transform(frames, None)
-    features = model.backbone(images.tensors)
-    model.eval()
-    proposals, _ = model.rpn(images, features)
     with pytest.raises(ValueError, match="the abc head reads network input channels"):
-        model.roi_heads(features, proposals, images.image_sizes)
+        _roi_heads_without_network_input(model, frames)
 
 
 def test_fpn_channels_set_the_width_of_every_head():

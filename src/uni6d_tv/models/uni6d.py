@@ -322,6 +322,7 @@ class Uni6D(MaskRCNN):
         # every network input channel after RGB carries geometry
         geometry_channels = list(range(FRAME_LAYOUT.rgb.stop, channels.num_channels)) if rt_input_geometry else []
         colour_channels = list(range(FRAME_LAYOUT.rgb.start, FRAME_LAYOUT.rgb.stop)) if abc_input_colour else []
+        abc_in_channels = out_channels + len(colour_channels)
         if rt_head is None:
             rt_head = TwoMLPHead((out_channels + len(geometry_channels)) * resolution**2, representation_size)
         if rt_predictor is None:
@@ -350,9 +351,7 @@ class Uni6D(MaskRCNN):
             base.mask_predictor,
             rt_head=rt_head,
             rt_predictor=rt_predictor,
-            abc_head=abc_head
-            if abc_head is not None
-            else MaskRCNNHeads(out_channels + len(colour_channels), mask_head_layers, 1),
+            abc_head=abc_head if abc_head is not None else MaskRCNNHeads(abc_in_channels, mask_head_layers, 1),
             abc_predictor=abc_predictor if abc_predictor is not None else ABCPredictor(mask_head_layers[-1], num_classes),
             symmetric=_symmetric_mask(symmetric_classes, num_classes),
             object_points=points,
@@ -707,7 +706,8 @@ _BUILDER_DOC = """Uni6D with a {arch}-FPN backbone, built like torchvision's ``m
         trainable_backbone_layers (int, optional): layers to train from the last block, 0-5, as
             torchvision; default 3 with ImageNet weights, all 5 without (conv1 always trains).
         fpn_channels (int): channels of the FPN's outputs, and so of every RoI head's input
-            (torchvision's and the paper's 256; the CPU demo's 128 halves its training step).
+            (torchvision's and the paper's 256; the CPU demo's 64 trains its step about twice
+            as fast, ``benchmarks/bench_demo_step.py``).
         **kwargs: :class:`Uni6D` parameters (``channels``, ``object_points``,
             ``symmetric_classes``, ``loss_weights``, ``min_size``, ...).
 
