@@ -15,7 +15,7 @@ __all__ = ["add_parser", "settings_from_args", "run"]
 
 _EXAMPLES = """\
 examples:
-  uni6d demo                      # longer: FULL_TIME measured on 2 idle cores
+  uni6d demo                      # longer: about 22 minutes on 2 idle cores
   uni6d demo --quick              # about 2 min 45 s on 2 idle cores, a smaller run
   uni6d demo --out runs/demo --seed 1 --overwrite
 

@@ -16,7 +16,7 @@ class DemoSettings:
     """Sizes of the demo's dataset, model and training run.
 
     :meth:`full` is what ``uni6d demo`` runs, :meth:`quick` what ``uni6d demo --quick`` runs
-    (2 min 42 s on 2 idle cores with 2 torch threads, and FULL_TIME, measured for 0.5.0;
+    (2 min 42 s on 2 idle cores with 2 torch threads, and ``uni6d demo`` 21 min 35 s, measured for 0.5.0;
     BENCHMARKS.md).
 
     Args:
@@ -54,7 +54,7 @@ class DemoSettings:
         representation_size (int): FC width of the box and RT heads (the paper's 1024 costs
             CPU time that more steps use better).
         mask_head_layers (tuple[int, ...]): 3x3 convolution widths of the mask and abc heads.
-        fpn_channels (int): the FPN's width: 64, not torchvision's 256, trains a demo step 2.6x
+        fpn_channels (int): the FPN's width: 64, not torchvision's 256, trains a demo step 2.3x
             faster on the CPU and scored within the seed-to-seed spread (BENCHMARKS.md, 0.5.0).
         abc_input_colour (bool): the abc head also reads the RoI-aligned RGB input: on the
             full demo at 12 epochs, ``abc+icp`` ADD(S) AUC 50.9 against 41.0 without
