@@ -18,10 +18,10 @@ from torch import nn, Tensor
 from torchvision.models import resnet18, ResNet18_Weights, resnet50, ResNet50_Weights
 from torchvision.models._api import register_model, WeightsEnum
 from torchvision.models._utils import _ovewrite_value_param
-from torchvision.models.detection.backbone_utils import BackboneWithFPN, _resnet_fpn_extractor, _validate_trainable_layers
+from torchvision.models.detection.backbone_utils import _resnet_fpn_extractor, _validate_trainable_layers
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
 from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
-from torchvision.ops import misc as misc_nn_ops
+from torchvision.ops import FeaturePyramidNetwork, misc as misc_nn_ops
 
 from ..frame import FRAME_LAYOUT, ChannelConfig
 from .heads import ABCPredictor, RTPredictor
@@ -661,14 +661,11 @@ def _uni6d_resnet_fpn(
         raise ValueError(f"fpn_channels must be a positive integer (torchvision's FPN has 256), got {fpn_channels!r}")
     backbone = _resnet_fpn_extractor(resnet, trainable_backbone_layers)
     if fpn_channels != backbone.out_channels:
-        # torchvision's extractor fixes 256 channels: the same layers and freezing, another width
-        backbone = BackboneWithFPN(
-            backbone.body,
-            backbone.body.return_layers,
-            [block[0].in_channels for block in backbone.fpn.inner_blocks],
-            fpn_channels,
-            extra_blocks=backbone.fpn.extra_blocks,
+        # torchvision's extractor fixes 256 channels: keep its body and freezing, swap the FPN
+        backbone.fpn = FeaturePyramidNetwork(
+            [block[0].in_channels for block in backbone.fpn.inner_blocks], fpn_channels, backbone.fpn.extra_blocks
         )
+        backbone.out_channels = fpn_channels
     # the extra input channels' filters are new, so conv1 trains even where torchvision freezes it
     backbone.body.conv1.requires_grad_(True)
     model = Uni6D(backbone, num_classes=num_classes, channels=channels, **kwargs)
