@@ -4,7 +4,8 @@ One ``uni6d_resnet50_fpn`` (random weights, every channel) on one RGB-D image, w
 threshold below any softmax score so that it keeps exactly ``--detections`` detections
 (checked). The same model is run with each ``pose_source`` in turn, interleaved: ``rt`` (the
 RT head alone, the paper's path), ``abc`` (the abc head plus the robust rigid fit),
-``rt+icp``, ``abc+icp`` and ``auto`` (every candidate plus the depth residuals). Random
+``rt+icp``, ``abc+icp`` and ``auto`` (every candidate, the ICP search from 24 quarter
+turns and the pose scores). Random
 weights give random poses and masks, but every fit runs a fixed number of iterations on
 every detection, so the cost is the trained model's. Reported: the median time of each
 source, the time it adds over ``rt`` and the ratio.

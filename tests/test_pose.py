@@ -1,4 +1,5 @@
-"""uni6d_tv.pose: rigid fits, the robust fits, ICP and the RoI-grid sampling."""
+"""uni6d_tv.pose: rigid fits, the robust fits, ICP, the search over starting rotations, the
+pose scores and the RoI-grid sampling."""
 
 import math
 
@@ -10,11 +11,15 @@ from uni6d_tv.frame import frame_points
 from uni6d_tv.geometry import depth_normals, quaternion_to_rotation_matrix, transform_points
 from uni6d_tv.metrics import rotation_error
 from uni6d_tv.pose import (
+    correspondence_residual,
+    cube_rotations,
     depth_residual,
     fit_rigid,
     fit_rigid_irls,
     fit_rigid_ransac,
     icp,
+    icp_search,
+    pose_score,
     sample_roi_grid,
 )
 
@@ -220,3 +225,89 @@ def test_sample_roi_grid_takes_the_nearest_pixel_of_each_cell_centre():
 def test_bad_shapes_are_refused(call):
     with pytest.raises(ValueError):
         call()
+
+
+def test_cube_rotations_are_the_24_proper_signed_permutations_and_a_group():
+    turns = cube_rotations(dtype=torch.float64)
+    assert turns.shape == (24, 3, 3)
+    torch.testing.assert_close(turns[0], torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(turns @ turns.transpose(1, 2), torch.eye(3, dtype=torch.float64).expand(24, 3, 3))
+    assert torch.allclose(torch.linalg.det(turns), torch.ones(24, dtype=torch.float64))
+    keys = {tuple(m.flatten().tolist()) for m in turns}
+    assert len(keys) == 24
+    products = (turns[:, None] @ turns[None]).flatten(0, 1)
+    assert {tuple(m.flatten().tolist()) for m in products} == keys
+
+
+def _quarter_turn_scene():
+    """Two cuboids seen in depth, ``[2, N, 3]`` points of each (strided from its mask), normals,
+    true poses, and starts a quarter turn (plus 10 degrees) off."""
+    half = (0.06, 0.04, 0.03)
+    objects = [
+        Primitive("cuboid", half, _perturbation((1, 2, 0.5), 40), torch.tensor([-0.08, 0.0, 0.6]).double(), 1),
+        Primitive("cuboid", half, _perturbation((0, 1, -1), 70), torch.tensor([0.09, 0.02, 0.65]).double(), 2),
+    ]
+    scene = make_scene(96, 128, objects=objects, hole_fraction=0.0)
+    point_map = frame_points(scene.frame.as_subclass(torch.Tensor))
+    points = point_map.flatten(1).T
+    normal_map = depth_normals(point_map).flatten(1).T
+    picks = []
+    for o in objects:
+        index = torch.where((scene.label_map.flatten() == o.label) & (points[:, 2] > 0))[0]
+        picks.append(index[torch.linspace(0, len(index) - 1, 300).round().long()])
+    picks = torch.stack(picks)
+    R_true = torch.stack([o.R for o in objects]).float()
+    t_true = torch.stack([o.t for o in objects]).float()
+    quarter = torch.stack([_perturbation((1, 0, 0), 90), _perturbation((0, 0, 1), -90)]).float()
+    R_start = _perturbation((1, -1, 2), 10).float() @ R_true @ quarter
+    model = _cuboid_surface(half).expand(2, -1, -1)
+    return model, points[picks], normal_map[picks], torch.ones(2, 300), R_true, t_true, R_start, t_true + 0.01
+
+
+def _add_s(model, R, t, R_true, t_true):
+    """ADD-S: mean distance of each truly placed model point to the nearest estimated one."""
+    return torch.cdist(transform_points(R_true, t_true, model), transform_points(R, t, model)).min(dim=-1).values.mean(-1)
+
+
+def test_icp_search_recovers_a_pose_that_icp_from_a_quarter_turn_off_misses():
+    model, observed, normals, weights, R_true, t_true, R_start, t_start = _quarter_turn_scene()
+    plain = icp(model, observed, weights, R_start, t_start, normals=normals, iterations=10, keep=0.9)
+    assert (_add_s(model, plain.rotations, plain.translations, R_true, t_true) > 0.005).all()
+    found, scores = icp_search(model, observed, weights, R_start, t_start, normals=normals, keep=0.9)
+    assert found.valid.all()
+    # the depth alone fixes the cuboid up to its half turns, which ADD-S does not count
+    assert (_add_s(model, found.rotations, found.translations, R_true, t_true) < 0.002).all()
+    torch.testing.assert_close(scores, depth_residual(model, observed, weights, found.rotations, found.translations, keep=0.9))
+    # object coordinates of the observed points break the tie between the look-alike half turns
+    obj = transform_points(R_true.transpose(1, 2), -(R_true.transpose(1, 2) @ t_true[..., None])[..., 0], observed)
+    told, _ = icp_search(
+        model, observed, weights, R_start, t_start, normals=normals, keep=0.9, obj_points=obj, correspondence_weight=0.05
+    )
+    assert rotation_error(told.rotations, R_true).max() < 1.0
+    assert (told.translations - t_true).norm(dim=-1).max() < 0.002
+
+
+def test_icp_search_batched_and_per_detection_agree():
+    model, observed, normals, weights, _, _, R_start, t_start = _quarter_turn_scene()
+    batched, scores = icp_search(model, observed, weights, R_start, t_start, normals=normals)
+    for one in ([0], [1]):
+        single, score = icp_search(model[one], observed[one], weights[one], R_start[one], t_start[one], normals=normals[one])
+        torch.testing.assert_close(single.rotations, batched.rotations[one], atol=1e-5, rtol=0)
+        torch.testing.assert_close(single.translations, batched.translations[one], atol=1e-6, rtol=0)
+        torch.testing.assert_close(score, scores[one])
+
+
+def test_pose_score_adds_the_correspondence_residual_and_refuses_a_weight_without_coordinates():
+    obj, cam, R, t, _ = correspondences(count=2, points=50)
+    obj, cam, R, t = obj.float(), cam.float(), R.float(), t.float()
+    weights = torch.ones(2, 50)
+    torch.testing.assert_close(correspondence_residual(obj, cam, weights, R, t), torch.zeros(2), atol=1e-6, rtol=0)
+    shifted = t + torch.tensor([0.01, 0.0, 0.0])
+    torch.testing.assert_close(correspondence_residual(obj, cam, weights, R, shifted), torch.full((2,), 0.01))
+    depth = depth_residual(obj, cam, weights, R, shifted)
+    score = pose_score(obj, cam, weights, R, shifted, obj_points=obj, correspondence_weight=0.5)
+    torch.testing.assert_close(score, depth + 0.005)
+    with pytest.raises(ValueError, match="obj_points"):
+        pose_score(obj, cam, weights, R, t, correspondence_weight=0.5)
+    with pytest.raises(ValueError, match="turns"):
+        icp_search(obj, cam, weights, R, t, turns=torch.eye(3))

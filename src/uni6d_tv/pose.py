@@ -8,7 +8,8 @@ Uni6D's abc head predicts object coordinates on each detection's ``M x M`` RoI g
 frame's camera points sampled on the same grid (:func:`sample_roi_grid`) are their
 correspondences. :func:`fit_rigid` (weighted Kabsch), :func:`fit_rigid_irls` and
 :func:`fit_rigid_ransac` turn them into poses; :func:`icp` refines any pose against the
-observed points; :func:`depth_residual` scores how well a pose explains them.
+observed points, :func:`icp_search` from many starting rotations; :func:`pose_score`
+(:func:`depth_residual`, and :func:`correspondence_residual`) scores how well a pose explains them.
 
 Convention: metres; OpenCV camera frame; a pose maps object to camera,
 ``x_cam = R x_obj + t``; pixel ``(u, v) = (column, row)`` with pixel centres at integers
@@ -18,6 +19,7 @@ depth, background): weights are never negative.
 
 from __future__ import annotations
 
+import itertools
 from typing import NamedTuple, Optional, Tuple
 
 import torch
@@ -34,13 +36,18 @@ __all__ = [
     "sample_roi_grid",
     "nearest_model_points",
     "icp",
+    "icp_search",
+    "cube_rotations",
     "depth_residual",
+    "correspondence_residual",
+    "pose_score",
 ]
 
 #: Where Uni6D's inference pose comes from: the RT head ("rt", the paper's, no
 #: post-processing), a rigid fit to the abc head's object coordinates ("abc"), either refined
-#: by ICP against the depth ("rt+icp", "abc+icp"), or per detection the one of those that
-#: best explains the depth ("auto"). See :class:`~uni6d_tv.models.Uni6D`.
+#: by ICP against the depth ("rt+icp", "abc+icp"), or per detection the best-scoring
+#: (:func:`pose_score`) of those and of an :func:`icp_search` from the abc pose ("auto").
+#: See :class:`~uni6d_tv.models.Uni6D`.
 POSE_SOURCES = ("rt", "abc", "rt+icp", "abc+icp", "auto")
 
 # fits in float64: a 3x3 SVD is cheap, and float32 covariances of points a few centimetres
@@ -411,6 +418,14 @@ def icp(
     return RigidFit(R, t, valid)
 
 
+def _trimmed_mean(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
+    """``[...]`` weighted mean of the ``keep`` fraction of nearest pairs; ``inf`` where none has weight."""
+    kept = _trimmed(distance, weights, keep)
+    total = kept.sum(dim=-1)
+    mean = (kept * distance).sum(dim=-1) / total.clamp_min(1e-12)
+    return torch.where(total > 0, mean, torch.full_like(mean, float("inf")))
+
+
 def depth_residual(
     model_points: Tensor, observed: Tensor, weights: Tensor, rotations: Tensor, translations: Tensor, *, keep: float = 0.8
 ) -> Tensor:
@@ -432,7 +447,186 @@ def depth_residual(
     """
     _check_icp_inputs(model_points, observed, weights, rotations, translations)
     _, distance = nearest_model_points(model_points, rotations, translations, observed)
-    kept = _trimmed(distance, weights, keep)
-    total = kept.sum(dim=-1)
-    mean = (kept * distance).sum(dim=-1) / total.clamp_min(1e-12)
-    return torch.where(total > 0, mean, torch.full_like(mean, float("inf")))
+    return _trimmed_mean(distance, weights, keep)
+
+
+def correspondence_residual(
+    obj_points: Tensor, cam_points: Tensor, weights: Tensor, rotations: Tensor, translations: Tensor, *, keep: float = 0.8
+) -> Tensor:
+    """How far a pose leaves the correspondences apart: lower agrees better.
+
+    The weighted mean of ``||R o_n + t - c_n||`` over the ``keep`` fraction of nearest
+    pairs. Unlike :func:`depth_residual` it tells apart the rotations under which a shape
+    looks the same (a box turned half a turn), as far as the object coordinates ``o`` do.
+
+    Args:
+        obj_points (Tensor): ``[K, N, 3]`` object-frame points (e.g. the abc head's).
+        cam_points (Tensor): ``[K, N, 3]`` their camera-frame correspondences.
+        weights (Tensor): ``[K, N]`` non-negative weights.
+        rotations (Tensor): ``[K, 3, 3]``.
+        translations (Tensor): ``[K, 3]`` metres.
+        keep (float): fraction of the weighted pairs that count, in ``(0, 1]``.
+
+    Returns:
+        Tensor: ``[K]`` metres; ``inf`` where no pair has weight.
+    """
+    _check_correspondences(obj_points, cam_points, weights)
+    if rotations.shape != (obj_points.shape[0], 3, 3) or translations.shape != (obj_points.shape[0], 3):
+        raise ValueError(
+            f"the pose must be R [K={obj_points.shape[0]}, 3, 3] and t [K, 3], got {tuple(rotations.shape)} and "
+            f"{tuple(translations.shape)}"
+        )
+    return _trimmed_mean(_residuals(torch.cat((rotations, translations[..., None]), dim=-1), obj_points, cam_points), weights, keep)
+
+
+def pose_score(
+    model_points: Tensor,
+    observed: Tensor,
+    weights: Tensor,
+    rotations: Tensor,
+    translations: Tensor,
+    *,
+    obj_points: Optional[Tensor] = None,
+    correspondence_weight: float = 0.0,
+    keep: float = 0.8,
+) -> Tensor:
+    """How well a pose explains a detection, lower better: :func:`depth_residual` plus
+    ``correspondence_weight`` times :func:`correspondence_residual` with ``obj_points``.
+
+    The depth alone cannot tell a shape's look-alike rotations apart; a small weight on the
+    correspondences breaks those ties and little else.
+
+    Args:
+        model_points (Tensor): ``[K, P, 3]`` object model points.
+        observed (Tensor): ``[K, N, 3]`` camera-frame points.
+        weights (Tensor): ``[K, N]`` non-negative weights of the observed points.
+        rotations (Tensor): ``[K, 3, 3]``.
+        translations (Tensor): ``[K, 3]`` metres.
+        obj_points (Tensor, optional): ``[K, N, 3]`` predicted object coordinates of the
+            observed points; needed when ``correspondence_weight > 0``.
+        correspondence_weight (float): weight of the correspondence residual, ``>= 0``.
+        keep (float): fraction of the weighted pairs that count, in ``(0, 1]``.
+
+    Returns:
+        Tensor: ``[K]`` metres; ``inf`` where no observed point has weight.
+    """
+    if correspondence_weight < 0 or (correspondence_weight > 0 and obj_points is None):
+        raise ValueError(
+            f"correspondence_weight must be >= 0, and > 0 only with obj_points, got {correspondence_weight} "
+            f"with obj_points {'given' if obj_points is not None else 'None'}"
+        )
+    score = depth_residual(model_points, observed, weights, rotations, translations, keep=keep)
+    if correspondence_weight > 0:
+        score = score + correspondence_weight * correspondence_residual(
+            obj_points, observed, weights, rotations, translations, keep=keep
+        )
+    return score
+
+
+def cube_rotations(*, dtype: torch.dtype = torch.float32, device: Optional[torch.device] = None) -> Tensor:
+    """The 24 rotations that map the coordinate axes onto the axes (the cube's rotation group).
+
+    Returns:
+        Tensor: ``[24, 3, 3]`` signed permutation matrices with ``det = +1``; the first is
+        the identity.
+    """
+    rotations = []
+    for order in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            matrix = torch.zeros(3, 3, dtype=torch.float64)
+            matrix[torch.arange(3), torch.tensor(order)] = torch.tensor(signs, dtype=torch.float64)
+            if torch.linalg.det(matrix) > 0:
+                rotations.append(matrix)
+    return torch.stack(rotations).to(dtype=dtype, device=device)
+
+
+def icp_search(
+    model_points: Tensor,
+    observed: Tensor,
+    weights: Tensor,
+    rotations: Tensor,
+    translations: Tensor,
+    *,
+    normals: Optional[Tensor] = None,
+    turns: Optional[Tensor] = None,
+    obj_points: Optional[Tensor] = None,
+    correspondence_weight: float = 0.0,
+    coarse_iterations: int = 5,
+    coarse_points: int = 128,
+    iterations: int = 10,
+    keep: float = 0.8,
+    min_points: int = 3,
+) -> Tuple[RigidFit, Tensor]:
+    """ICP from many starting rotations, per detection: the best explains the depth.
+
+    ICP only refines: from a rotation a quarter turn off it settles on a wrong pose. This
+    starts it from the given pose turned by each of ``turns`` in the object frame,
+    ``R_h = R T_h``, with ``t_h`` keeping the model's centroid where the given pose put it,
+    runs ``coarse_iterations`` steps of :func:`icp` from each with ``coarse_points`` of the
+    model points (evenly strided), keeps the start whose result scores best
+    (:func:`pose_score`) and refines it with ``iterations`` steps on every model point. The
+    work is fixed, ``K x H`` coarse problems, so a batch stays in step.
+
+    Convention: see the module docstring.
+
+    Args:
+        model_points (Tensor): ``[K, P, 3]`` each detection's object model points.
+        observed (Tensor): ``[K, N, 3]`` camera-frame points seen on each detection.
+        weights (Tensor): ``[K, N]`` non-negative weights of the observed points.
+        rotations (Tensor): ``[K, 3, 3]`` the pose the turns start from.
+        translations (Tensor): ``[K, 3]`` metres.
+        normals (Tensor, optional): ``[K, N, 3]`` observed normals (point-to-plane, as :func:`icp`).
+        turns (Tensor, optional): ``[H, 3, 3]`` object-frame rotations; default
+            :func:`cube_rotations` (24, the identity among them).
+        obj_points (Tensor, optional): ``[K, N, 3]`` predicted object coordinates of the
+            observed points, for :func:`pose_score`'s correspondence term.
+        correspondence_weight (float): that term's weight (0: the depth alone).
+        coarse_iterations (int): ICP steps from each start.
+        coarse_points (int): model points in those steps.
+        iterations (int): ICP steps of the chosen start, on every model point.
+        keep (float): fraction of the weighted pairs kept, as :func:`icp`.
+        min_points (int): fewer weighted observed points keep the given pose, not valid.
+
+    Returns:
+        tuple[RigidFit, Tensor]: the chosen, refined poses (``valid`` as :func:`icp`'s) and
+        their ``[K]`` scores (metres).
+    """
+    _check_icp_inputs(model_points, observed, weights, rotations, translations)
+    if turns is None:
+        turns = cube_rotations(dtype=rotations.dtype, device=rotations.device)
+    if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
+        raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
+    if coarse_iterations < 0 or coarse_points < 1:
+        raise ValueError(f"coarse_iterations must be >= 0 and coarse_points >= 1, got {coarse_iterations} and {coarse_points}")
+    num, hypotheses = rotations.shape[0], turns.shape[0]
+    centroid = model_points.mean(dim=1)  # [K, 3]
+    placed_centroid = (rotations @ centroid[..., None])[..., 0] + translations
+    starts = (rotations[:, None] @ turns.to(rotations)[None]).flatten(0, 1)  # [K*H, 3, 3]
+
+    def each(x: Optional[Tensor]) -> Optional[Tensor]:
+        return None if x is None else x.repeat_interleave(hypotheses, dim=0)
+
+    start_t = each(placed_centroid) - (starts @ each(centroid)[..., None])[..., 0]
+    stride = torch.linspace(0, model_points.shape[1] - 1, min(coarse_points, model_points.shape[1]))
+    coarse_model = model_points[:, stride.round().long().to(model_points.device)]
+    coarse = icp(
+        each(coarse_model), each(observed), each(weights), starts, start_t, normals=each(normals),
+        iterations=coarse_iterations, keep=keep, min_points=min_points,
+    )  # fmt: skip
+    coarse_scores = pose_score(
+        each(coarse_model), each(observed), each(weights), coarse.rotations, coarse.translations,
+        obj_points=each(obj_points), correspondence_weight=correspondence_weight, keep=keep,
+    ).view(num, hypotheses)  # fmt: skip
+    rows = torch.arange(num, device=rotations.device)
+    best = coarse_scores.argmin(dim=1)
+    refined = icp(
+        model_points, observed, weights, coarse.rotations.view(num, hypotheses, 3, 3)[rows, best],
+        coarse.translations.view(num, hypotheses, 3)[rows, best], normals=normals, iterations=iterations, keep=keep,
+        min_points=min_points,
+    )  # fmt: skip
+    R = torch.where(refined.valid[:, None, None], refined.rotations, rotations)
+    t = torch.where(refined.valid[:, None], refined.translations, translations)
+    scores = pose_score(
+        model_points, observed, weights, R, t, obj_points=obj_points, correspondence_weight=correspondence_weight, keep=keep
+    )
+    return RigidFit(R, t, refined.valid), scores

@@ -108,8 +108,9 @@ def add_pose_source_argument(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="SOURCE",
         help="where the poses come from: rt (the RT head, no post-processing), abc (rigid fit to the abc head's "
-        "object coordinates), rt+icp / abc+icp (refined by ICP against the depth), auto (per detection the one "
-        "that agrees best with the depth); default the model's",
+        "object coordinates), rt+icp / abc+icp (refined by ICP against the depth), auto (per detection the best "
+        "of those and of an ICP search from 24 quarter turns, by agreement with the depth and the abc coordinates; "
+        "the slowest); default the model's",
     )
 
 

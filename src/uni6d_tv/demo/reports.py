@@ -105,11 +105,15 @@ def write_reports(
     width, height = settings.image_size
     instances = model_report.pooled.count
     last_epoch = fit_result.history[-1] if fit_result.history else {}
-    title = "uni6d demo: Uni6D (ResNet-18 FPN, trained from scratch) vs a mean-pose baseline"
+    title = (
+        f"uni6d demo: Uni6D (ResNet-18 with a {settings.fpn_channels}-channel FPN, trained from scratch) "
+        "vs a mean-pose baseline"
+    )
     context = [
         f"data:     {settings.num_train} training and {num_test} held-out synthetic RGB-D images at {width}x{height} "
         f"of {len(settings.objects)} objects ({source}); seed {seed}",
-        f"training: {fit_result.epochs_done} epochs, {fit_result.global_step} steps, "
+        f"training: {fit_result.epochs_done} epochs, {fit_result.global_step} steps ({settings.optimizer}, peak lr "
+        f"{settings.lr:g}), "
         f"final epoch loss {last_epoch.get('loss', math.nan):.3f}",
         "baseline: each class's mean training pose (chordal mean rotation, mean depth) on the ray "
         "through the centre of the model's own detected box",

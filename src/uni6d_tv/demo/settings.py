@@ -36,7 +36,10 @@ class DemoSettings:
             :data:`~uni6d_tv.synth.shading.BACKGROUNDS`.
         epochs (int): training epochs.
         batch_size (int): images per training step.
-        optimizer (str): ``"sgd"`` or ``"adamw"`` (:data:`~uni6d_tv.engine.config.OPTIMIZERS`).
+        optimizer (str): ``"adamw"`` or ``"sgd"`` (:data:`~uni6d_tv.engine.config.OPTIMIZERS`):
+            from random weights AdamW at lr 1e-3 trained both demos further than the paper's
+            SGD at 0.02 (full demo ``abc+icp`` ADD(S) AUC 77.9 against 66.4, bbox mAP 74.6
+            against 71.4; BENCHMARKS.md, 0.6.0).
         lr (float): peak learning rate.
         warmup_epochs (float): linear warm-up, epochs.
         lr_milestones (tuple[float, ...]): epochs at which the learning rate drops ×0.1.
@@ -78,8 +81,8 @@ class DemoSettings:
     background: str = "desaturated"
     epochs: int = 24
     batch_size: int = 4
-    optimizer: str = "sgd"
-    lr: float = 0.02
+    optimizer: str = "adamw"
+    lr: float = 0.001
     warmup_epochs: float = 1.0
     lr_milestones: Tuple[float, ...] = (18,)
     rt_weights: Tuple[float, ...] = (1.0, 5.0)

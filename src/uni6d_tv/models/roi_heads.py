@@ -24,7 +24,7 @@ from ..geometry import (
     rotation_matrix_to_quaternion,
     transform_points,
 )
-from ..pose import POSE_SOURCES, depth_residual, fit_rigid_irls, icp, sample_roi_grid
+from ..pose import POSE_SOURCES, fit_rigid_irls, icp, icp_search, pose_score, sample_roi_grid
 from .validation import check_object_points, check_targets
 
 __all__ = ["DEFAULT_POSE_SOURCE", "POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
@@ -46,6 +46,12 @@ _IRLS_ITERATIONS = 10
 _IRLS_SCALE_M = 0.005
 _ICP_ITERATIONS = 10
 _ICP_KEEP = 0.9
+# "auto"'s search: 24 quarter-turn starts, each 5 ICP steps on 128 model points, and the pose
+# score's weight on the abc correspondences: 0.1 against 0.05 and 0.2 on the 0.6.0 demos'
+# checkpoints; depth alone picks a shape's look-alike rotations (BENCHMARKS.md, 0.6.0)
+_SEARCH_ITERATIONS = 5
+_SEARCH_POINTS = 128
+_CORRESPONDENCE_WEIGHT = 0.1
 
 
 def pose_output_keys(source: str) -> Tuple[str, str, str]:
@@ -275,8 +281,10 @@ class Uni6DRoIHeads(RoIHeads):
     points ``(x, y, d)`` of the input, sampled on the same RoI grid and weighted by the
     predicted mask and valid depth; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by
     trimmed point-to-plane ICP (:func:`~uni6d_tv.pose.icp`, the normals from the grid's
-    neighbouring cells) of the class's model points against those camera points; ``"auto"`` per detection the candidate with the smallest
-    :func:`~uni6d_tv.pose.depth_residual`. Every detection also gets the RT head's own pose,
+    neighbouring cells) of the class's model points against those camera points; ``"auto"`` per detection the best-scoring
+    (:func:`~uni6d_tv.pose.pose_score`: the depth residual and a little of the abc
+    correspondences' residual) of those and of :func:`~uni6d_tv.pose.icp_search` from the
+    ``"abc"`` pose turned by each of the 24 quarter turns. Every detection also gets the RT head's own pose,
     ``rotations_rt`` ``[N, 3, 3]`` and ``translations_rt`` ``[N, 3]``, and ``pose_fallback``
     ``[N]`` bool: True where fewer than 16 grid cells had mask and depth, so the pose is the RT
     head's. With ``return_pose_candidates`` every source's pose is returned as well, under
@@ -628,13 +636,20 @@ class Uni6DRoIHeads(RoIHeads):
                 )  # fmt: skip
                 candidates[f"{start}+icp"] = (refined.rotations, refined.translations, fallback | ~refined.valid)
         if "auto" in sources:
-            names = [s for s in POSE_SOURCES if s in candidates]
-            residuals = torch.stack(
-                [depth_residual(model_points, observed, weights, *candidates[s][:2], keep=_ICP_KEEP) for s in names]
+            score = dict(obj_points=coords, correspondence_weight=_CORRESPONDENCE_WEIGHT, keep=_ICP_KEEP)
+            searched, searched_score = icp_search(
+                model_points, observed, weights, *candidates["abc"][:2], normals=normals,
+                coarse_iterations=_SEARCH_ITERATIONS, coarse_points=_SEARCH_POINTS, iterations=_ICP_ITERATIONS,
+                min_points=_MIN_FIT_CELLS, **score,
+            )  # fmt: skip
+            poses = [candidates[s][:2] for s in POSE_SOURCES if s in candidates]
+            poses.append((searched.rotations, searched.translations))
+            scores = torch.stack(
+                [pose_score(model_points, observed, weights, R, t, **score) for R, t in poses[:-1]] + [searched_score]
             )
-            best = residuals.argmin(dim=0)
+            best = scores.argmin(dim=0)
             rows = torch.arange(best.shape[0], device=best.device)
-            R, t = (torch.stack([candidates[s][i] for s in names])[best, rows] for i in range(2))
+            R, t = (torch.stack([pose[i] for pose in poses])[best, rows] for i in range(2))
             # too few cells for any fit: every candidate is the RT pose, which is a fallback
             candidates["auto"] = (R, t, (weights > 0).sum(dim=-1) < _MIN_FIT_CELLS)
         outputs: Dict[str, Tensor] = {}

@@ -182,7 +182,9 @@ class Uni6D(MaskRCNN):
     ``"rt"`` the RT head alone, the paper's, with no post-processing; ``"abc"`` a robust rigid
     fit of the abc head's object coordinates to the input's camera points on the same RoI
     grid; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by ICP against the depth inside the
-    predicted mask; ``"auto"`` per detection the candidate that agrees best with the depth.
+    predicted mask; ``"auto"`` per detection the best of those and of an ICP search from 24
+    quarter turns of the abc pose, by agreement with the depth and (a little) with the abc
+    head's object coordinates (:func:`~uni6d_tv.pose.pose_score`): it costs most, see BENCHMARKS.md.
     Every source but ``"rt"`` needs the ``xy`` channels, and the ICP ones ``object_points``.
 
     The channel config is saved in the state dict; loading a checkpoint saved with another
