@@ -16,7 +16,7 @@ class DemoSettings:
     """Sizes of the demo's dataset, model and training run.
 
     :meth:`full` is what ``uni6d demo`` runs, :meth:`quick` what ``uni6d demo --quick`` runs
-    (2 min 42 s on 2 idle cores with 2 torch threads, and ``uni6d demo`` 21 min 35 s, measured for 0.5.0;
+    (2 min 52 s on 2 idle cores with 2 torch threads, and ``uni6d demo`` 21 min 58 s, measured for 0.6.0;
     BENCHMARKS.md).
 
     Args:

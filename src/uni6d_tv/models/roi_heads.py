@@ -32,10 +32,10 @@ __all__ = ["DEFAULT_POSE_SOURCE", "POSE_SOURCES", "pose_output_keys", "loss_rt",
 _ABC_SOURCES = ("abc", "abc+icp", "auto")
 
 #: The pose source of a model built without one (where it has the xy channels and model
-#: points): on 0.5.0's full demo it scored ADD(S) AUC 66.4 against the RT head's 21.4 and
-#: rt+icp's 24.0, with a mean rotation error of 34° against their 125° / 122°, and ADD-S AUC
-#: 84.9 against 73.9 / 76.5; "auto" has the best ADD-S (86.6) but picks by depth alone,
-#: which cannot tell a shape's look-alike rotations apart (BENCHMARKS.md, 0.5.0).
+#: points): on 0.6.0's full demo it scored ADD(S) AUC 77.9 against the RT head's 20.9 and
+#: rt+icp's 21.9, with a mean rotation error of 21° against their 124° / 128°; "auto" scores
+#: a little higher (ADD-S AUC 90.2 against 88.3) at 2.6 times the added CPU time at 640x480
+#: with 20 detections (BENCHMARKS.md, 0.6.0).
 DEFAULT_POSE_SOURCE = "abc+icp"
 
 # the fit's settings: on 30 % outliers IRLS matched the accuracy of RANSAC (64 hypotheses) in
