@@ -476,7 +476,8 @@ def correspondence_residual(
             f"the pose must be R [K={obj_points.shape[0]}, 3, 3] and t [K, 3], got {tuple(rotations.shape)} and "
             f"{tuple(translations.shape)}"
         )
-    return _trimmed_mean(_residuals(torch.cat((rotations, translations[..., None]), dim=-1), obj_points, cam_points), weights, keep)
+    pose = torch.cat((rotations, translations[..., None]), dim=-1)
+    return _trimmed_mean(_residuals(pose, obj_points, cam_points), weights, keep)
 
 
 def pose_score(
@@ -597,7 +598,9 @@ def icp_search(
     if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
         raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
     if coarse_iterations < 0 or coarse_points < 1:
-        raise ValueError(f"coarse_iterations must be >= 0 and coarse_points >= 1, got {coarse_iterations} and {coarse_points}")
+        raise ValueError(
+            f"coarse_iterations must be >= 0 and coarse_points >= 1, got {coarse_iterations} and {coarse_points}"
+        )
     num, hypotheses = rotations.shape[0], turns.shape[0]
     centroid = model_points.mean(dim=1)  # [K, 3]
     placed_centroid = (rotations @ centroid[..., None])[..., 0] + translations
