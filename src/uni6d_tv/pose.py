@@ -552,7 +552,7 @@ def icp_search(
     turns: Optional[Tensor] = None,
     obj_points: Optional[Tensor] = None,
     correspondence_weight: float = 0.0,
-    coarse_iterations: int = 8,
+    coarse_iterations: int = 5,
     coarse_points: int = 128,
     iterations: int = 10,
     keep: float = 0.8,

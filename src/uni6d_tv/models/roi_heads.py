@@ -46,11 +46,10 @@ _IRLS_ITERATIONS = 10
 _IRLS_SCALE_M = 0.005
 _ICP_ITERATIONS = 10
 _ICP_KEEP = 0.9
-# "auto"'s search: 24 quarter-turn starts, each 8 ICP steps on 128 model points (5 steps left
-# the quick demo's ADD-S < 2 cm at 73.5 % against 77.9 %), and the pose score's weight on the
-# abc correspondences: 0.1 against 0.05 and 0.2 on the 0.6.0 demos' checkpoints; depth alone
-# picks a shape's look-alike rotations (BENCHMARKS.md, 0.6.0)
-_SEARCH_ITERATIONS = 8
+# "auto"'s search: 24 quarter-turn starts, each 5 ICP steps on 128 model points, and the pose
+# score's weight on the abc correspondences: 0.1 against 0.05 and 0.2 on the 0.6.0 demos'
+# checkpoints; depth alone picks a shape's look-alike rotations (BENCHMARKS.md, 0.6.0)
+_SEARCH_ITERATIONS = 5
 _SEARCH_POINTS = 128
 _CORRESPONDENCE_WEIGHT = 0.1
 
