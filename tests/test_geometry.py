@@ -98,6 +98,11 @@ def _plane_frame(height, width, seed):
     g = torch.Generator().manual_seed(seed)
     K = random_intrinsics(height, width, g)
     normal = torch.randn(3, generator=g, dtype=torch.float64) * torch.tensor([0.4, 0.4, 0.0], dtype=torch.float64)
+    # keep the plane in front of every pixel (n . ray >= 1/2 of n_z): a tilt as steep as the
+    # widest ray leaves part of the image with no depth, whose normals are rightly zero
+    slopes = [max(abs(c), abs(size - 1 - c)) / f for c, f, size in ((K[0, 2], K[0, 0], width), (K[1, 2], K[1, 1], height))]
+    limit = 0.5 / (slopes[0] + slopes[1])
+    normal[:2] = normal[:2].clamp(-limit, limit)
     normal[2] = 1.0
     normal = normal / normal.norm()
     depth, _, _ = render(height, width, K, [], plane=(normal, 1.2))
