@@ -313,8 +313,12 @@ def _check_icp_inputs(model_points: Tensor, observed: Tensor, weights: Tensor, R
         raise ValueError(
             f"observed must be [K, N, 3] with weights [K, N], got {tuple(observed.shape)} and {tuple(weights.shape)}"
         )
+    _check_pose(R, t, num)
+
+
+def _check_pose(R: Tensor, t: Tensor, num: int) -> None:
     if R.shape != (num, 3, 3) or t.shape != (num, 3):
-        raise ValueError(f"the starting pose must be R [K={num}, 3, 3] and t [K, 3], got {tuple(R.shape)} and {tuple(t.shape)}")
+        raise ValueError(f"the pose must be R [K={num}, 3, 3] and t [K, 3], got {tuple(R.shape)} and {tuple(t.shape)}")
 
 
 def _trimmed(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
@@ -471,11 +475,7 @@ def correspondence_residual(
         Tensor: ``[K]`` metres; ``inf`` where no pair has weight.
     """
     _check_correspondences(obj_points, cam_points, weights)
-    if rotations.shape != (obj_points.shape[0], 3, 3) or translations.shape != (obj_points.shape[0], 3):
-        raise ValueError(
-            f"the pose must be R [K={obj_points.shape[0]}, 3, 3] and t [K, 3], got {tuple(rotations.shape)} and "
-            f"{tuple(translations.shape)}"
-        )
+    _check_pose(rotations, translations, obj_points.shape[0])
     pose = torch.cat((rotations, translations[..., None]), dim=-1)
     return _trimmed_mean(_residuals(pose, obj_points, cam_points), weights, keep)
 
@@ -612,12 +612,13 @@ def icp_search(
     start_t = each(placed_centroid) - (starts @ each(centroid)[..., None])[..., 0]
     stride = torch.linspace(0, model_points.shape[1] - 1, min(coarse_points, model_points.shape[1]))
     coarse_model = model_points[:, stride.round().long().to(model_points.device)]
+    coarse_model, coarse_observed, coarse_weights = each(coarse_model), each(observed), each(weights)
     coarse = icp(
-        each(coarse_model), each(observed), each(weights), starts, start_t, normals=each(normals),
+        coarse_model, coarse_observed, coarse_weights, starts, start_t, normals=each(normals),
         iterations=coarse_iterations, keep=keep, min_points=min_points,
     )  # fmt: skip
     coarse_scores = pose_score(
-        each(coarse_model), each(observed), each(weights), coarse.rotations, coarse.translations,
+        coarse_model, coarse_observed, coarse_weights, coarse.rotations, coarse.translations,
         obj_points=each(obj_points), correspondence_weight=correspondence_weight, keep=keep,
     ).view(num, hypotheses)  # fmt: skip
     rows = torch.arange(num, device=rotations.device)

@@ -643,11 +643,10 @@ class Uni6DRoIHeads(RoIHeads):
                 min_points=_MIN_FIT_CELLS, **score,
             )  # fmt: skip
             poses = [candidates[s][:2] for s in POSE_SOURCES if s in candidates]
+            scores = [pose_score(model_points, observed, weights, R, t, **score) for R, t in poses]
             poses.append((searched.rotations, searched.translations))
-            scores = torch.stack(
-                [pose_score(model_points, observed, weights, R, t, **score) for R, t in poses[:-1]] + [searched_score]
-            )
-            best = scores.argmin(dim=0)
+            scores.append(searched_score)
+            best = torch.stack(scores).argmin(dim=0)
             rows = torch.arange(best.shape[0], device=best.device)
             R, t = (torch.stack([pose[i] for pose in poses])[best, rows] for i in range(2))
             # too few cells for any fit: every candidate is the RT pose, which is a fallback
