@@ -106,6 +106,57 @@ def test_textured_obj_folder(tmp_path):
     assert (albedo[:, 0] > 0.9).all() and (albedo[:, 2] < 0.1).all()
 
 
+def _analytic_texture(size: int) -> np.ndarray:
+    """Red ramps with u, green with v (linear, so bilinear look-ups are exact), blue is a checker."""
+    centres = (np.arange(size) + 0.5) / size
+    texture = np.zeros((size, size, 3), dtype=np.uint8)
+    texture[..., 0] = np.round(20 + 200 * centres)[None, :]
+    texture[..., 1] = np.round(20 + 200 * (1 - centres))[:, None]  # row 0 is the top: v = 1
+    cells = np.arange(size) // (size // 4)
+    texture[..., 2] = np.where((cells[:, None] + cells[None, :]) % 2 == 0, 230, 30)
+    return texture
+
+
+def test_textured_quad_renders_its_analytic_texture(tmp_path):
+    """A textured OBJ quad facing the camera, loaded and ray cast: each pixel's colour is the
+    texture at the UV that the pixel's ray meets, computed in closed form."""
+    from PIL import Image
+
+    from uni6d_tv.renderer import RaycastRenderer
+
+    size, half, z = 64, 0.05, 0.3
+    folder = tmp_path / "models" / "quad"
+    folder.mkdir(parents=True)
+    vertices = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]])
+    # OBJ's v is up; the camera's y is down: the quad's top row (y = -half) has v = 1
+    uv = np.stack(((vertices[:, 0] + half) / (2 * half), (half - vertices[:, 1]) / (2 * half)), axis=1)
+    quad = trimesh.Trimesh(vertices, [[0, 1, 2], [0, 2, 3]], process=False)
+    quad.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(_analytic_texture(size)))
+    quad.export(folder / "textured.obj")
+    [obj] = load_models_dir(tmp_path / "models", texture_size=size)
+    assert obj.appearance.kind == "texture"
+
+    width = height = 80
+    K = np.array([[200.0, 0, 39.5], [0, 200.0, 39.5], [0, 0, 1]])
+    render = RaycastRenderer({1: obj.mesh}).render([1], np.eye(3)[None], np.array([[0.0, 0.0, z]]), K, width, height)
+    rows, cols = np.nonzero(render.instance == 0)
+    x, y = (cols - K[0, 2]) * z / K[0, 0], (rows - K[1, 2]) * z / K[1, 1]
+    u, v = (x + half) / (2 * half), (half - y) / (2 * half)
+    # pixels whose UV lies half a texel inside the border (no wrap-around blend there)
+    inside = (np.minimum(u, 1 - u) > 1 / size) & (np.minimum(v, 1 - v) > 1 / size)
+    assert inside.sum() > 0.8 * (2 * half * K[0, 0] / z) ** 2
+    rgb = obj.appearance.albedo(render.face_index[rows, cols], render.barycentrics[rows, cols])[inside] * 255
+    u, v = u[inside], v[inside]
+    np.testing.assert_allclose(rgb[:, 0], 20 + 200 * u, atol=1.0)
+    np.testing.assert_allclose(rgb[:, 1], 20 + 200 * v, atol=1.0)
+    # the checker away from its cell edges: cell (row, col) of 4x4, row 0 at the top (v = 1)
+    cell_u, cell_v = u * 4, (1 - v) * 4
+    clear = (np.abs(cell_u - np.round(cell_u)) > 1 / 16 * 4) & (np.abs(cell_v - np.round(cell_v)) > 1 / 16 * 4)
+    expected = np.where((np.floor(cell_u) + np.floor(cell_v)) % 2 == 0, 230, 30)
+    np.testing.assert_allclose(rgb[clear, 2], expected[clear], atol=1.0)
+    assert clear.sum() > 100 and (expected[clear] == 30).any() and (expected[clear] == 230).any()
+
+
 def test_bop_models_folder(tmp_path):
     folder = tmp_path / "models"
     folder.mkdir()

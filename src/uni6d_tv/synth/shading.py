@@ -17,7 +17,7 @@ import numpy as np
 # soft edges, which read as markings rather than as shading
 _PATTERN_GAIN = 6.0
 
-__all__ = ["Appearance", "lambert", "smooth_noise", "noise_image", "desaturated_image", "BACKGROUNDS", "DepthNoise"]
+__all__ = ["Appearance", "sample_bilinear", "lambert", "smooth_noise", "noise_image", "desaturated_image", "BACKGROUNDS", "DepthNoise"]
 
 
 @dataclass
@@ -179,11 +179,7 @@ class Appearance:
             points = np.einsum("mk,mkc->mc", barycentrics, self.face_points[face_index])
             return np.clip(self.color_offset + points @ self.color_matrix.T, 0.0, 1.0)
         uv = np.einsum("mk,mkc->mc", barycentrics, self.face_uv[face_index])
-        height, width = self.texture.shape[:2]
-        # nearest texel, wrapping like a repeating texture
-        col = (np.mod(uv[:, 0], 1.0) * width).astype(np.int64).clip(0, width - 1)
-        row = ((1.0 - np.mod(uv[:, 1], 1.0)) * height).astype(np.int64).clip(0, height - 1)
-        return self.texture[row, col].astype(np.float32) / 255.0
+        return sample_bilinear(self.texture, uv)
 
     def pattern_color(self, points: np.ndarray) -> np.ndarray:
         """A ``"procedural"`` appearance's colour at object-frame points.
@@ -209,6 +205,37 @@ class Appearance:
         flat_faces = np.arange(len(faces)).repeat(3)
         colors[faces.ravel()] = np.round(self.albedo(flat_faces, corners.reshape(-1, 3)) * 255).astype(np.uint8)
         return colors
+
+
+def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear texture look-up, wrapping like a repeating texture.
+
+    Args:
+        texture (ndarray): ``[h, w, 3]`` uint8 image.
+        uv (ndarray): ``[M, 2]`` texture coordinates.
+
+    Returns:
+        ndarray: ``[M, 3]`` float32 RGB in [0, 1].
+
+    Convention: ``(0, 0)`` is the image's bottom-left corner and ``(1, 1)`` its top-right one
+    (OBJ); texel ``(row, col)`` has its centre at ``u = (col + 0.5) / w``,
+    ``v = 1 - (row + 0.5) / h``.
+    """
+    height, width = texture.shape[:2]
+    x = np.mod(uv[:, 0], 1.0) * width - 0.5
+    y = (1.0 - np.mod(uv[:, 1], 1.0)) * height - 0.5
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0).astype(np.float32)[:, None], (y - y0).astype(np.float32)[:, None]
+    c0, r0 = x0.astype(np.int64) % width, y0.astype(np.int64) % height
+    c1, r1 = (c0 + 1) % width, (r0 + 1) % height
+    def texel(rows, cols):
+        return texture[rows, cols].astype(np.float32)
+
+    # a + (b - a) f, exact where neighbouring texels are equal
+    top_left, bottom_left = texel(r0, c0), texel(r1, c0)
+    top = top_left + (texel(r0, c1) - top_left) * fx
+    bottom = bottom_left + (texel(r1, c1) - bottom_left) * fx
+    return (top + (bottom - top) * fy) / np.float32(255.0)
 
 
 def lambert(
