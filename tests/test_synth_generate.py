@@ -14,7 +14,7 @@ from uni6d_tv.synth.generate import generate_dataset
 from uni6d_tv.synth.objects import procedural_objects
 from uni6d_tv.renderer import pixel_rays
 from uni6d_tv.synth.scene import SceneConfig
-from uni6d_tv.synth.shading import DepthNoise
+from uni6d_tv.synth.sensor import DepthNoise
 
 SIZE = (96, 72)
 

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     from ..synth.generate import generate_dataset
     from ..synth.objects import default_objects, load_models_dir
     from ..synth.scene import SceneConfig
-    from ..synth.shading import DepthNoise
+    from ..synth.sensor import DepthNoise
 
     if args.models is not None:
         objects = load_models_dir(

@@ -4,8 +4,8 @@
 coordinates of meshes at given poses. Around it: :mod:`~uni6d_tv.synth.objects` (built-in YCB or procedural objects,
 mesh folders), :mod:`~uni6d_tv.synth.symmetry` (the symmetries a mesh has, as BOP entries),
 :mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras),
-:mod:`~uni6d_tv.synth.shading` (textures, procedural patterns, Lambert shading, backgrounds,
-depth noise),
+:mod:`~uni6d_tv.synth.shading` (textures, procedural patterns, Lambert shading, backgrounds),
+:mod:`~uni6d_tv.synth.sensor` (the depth sensor model),
 :mod:`~uni6d_tv.synth.compose` (one image with its labels), :mod:`~uni6d_tv.synth.bop_writer`
 (the BOP layout) and :mod:`~uni6d_tv.synth.generate` (the multi-process driver behind
 ``uni6d synth``).
@@ -27,7 +27,8 @@ if TYPE_CHECKING:
     from .generate import generate_dataset
     from .objects import SynthObject, default_objects, load_models_dir, procedural_objects, ycb_objects
     from .scene import Scene, SceneConfig
-    from .shading import Appearance, DepthNoise
+    from .sensor import DepthNoise
+    from .shading import Appearance
 
 __all__ = [
     "SynthObject",

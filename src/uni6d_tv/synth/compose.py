@@ -17,7 +17,8 @@ import numpy as np
 from .objects import SynthObject
 from ..renderer import RaycastRenderer, RenderResult
 from .scene import Scene, SceneConfig, sample_scene
-from .shading import BACKGROUNDS, DepthNoise, lambert
+from .sensor import DepthNoise
+from .shading import BACKGROUNDS, lambert
 
 __all__ = ["SyntheticImage", "ImageSynthesizer", "image_rng"]
 
@@ -108,7 +109,7 @@ class ImageSynthesizer:
                 rgb[r, c] = lambert(albedo, render.normals[r, c], light, ambient, diffuse)
         grain = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, 0.02) * 255)
         rgb = np.clip(rgb * (tint * 255) + grain + 0.5, 0.0, 255.0).astype(np.uint8)
-        depth = self.depth_noise.apply(depth_clean, rng)
+        depth = self.depth_noise.apply(depth_clean, rng, scene.K)
         return SyntheticImage(rgb=rgb, depth=depth, depth_clean=depth_clean, scene=scene, render=render)
 
     def _render_plane(self, rng, scene: Scene, rgb, light, ambient, diffuse) -> np.ndarray:

@@ -22,7 +22,7 @@ from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE, ImageWriter, write_camera, w
 from .compose import ImageSynthesizer
 from .objects import SynthObject, default_objects
 from .scene import SceneConfig, default_intrinsics
-from .shading import DepthNoise
+from .sensor import DepthNoise
 
 __all__ = ["generate_dataset"]
 
@@ -175,6 +175,6 @@ def _write_info(out_dir, objects, num_images, size, seed, scene_config, depth_no
         "units": "BOP: millimetres in the JSON files and models; depth png * depth_scale = mm",
         "objects": {str(obj.obj_id): obj.name for obj in objects},
         "scene_config": asdict(scene_config),
-        "depth_noise": asdict(depth_noise),
+        "depth_noise": depth_noise.settings(),
     }
     (out_dir / "synth_info.json").write_text(json.dumps(info, indent=2))

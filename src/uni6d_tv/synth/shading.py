@@ -1,8 +1,8 @@
-"""Surface colours, Lambert shading, random backgrounds and the depth sensor noise model.
+"""Surface colours, Lambert shading and random backgrounds.
 
 Convention: colours are RGB, uint8 when stored and float in [0, 1] when shaded; normals and
 light directions are unit vectors in the camera frame (OpenCV: x right, y down, z forward), the
-light direction pointing from the surface towards the light; depth is metres, 0 = missing.
+light direction pointing from the surface towards the light.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 # soft edges, which read as markings rather than as shading
 _PATTERN_GAIN = 6.0
 
-__all__ = ["Appearance", "sample_bilinear", "lambert", "smooth_noise", "noise_image", "desaturated_image", "BACKGROUNDS", "DepthNoise"]
+__all__ = ["Appearance", "sample_bilinear", "lambert", "smooth_noise", "noise_image", "desaturated_image", "BACKGROUNDS"]
 
 
 @dataclass
@@ -305,50 +305,3 @@ def desaturated_image(rng: np.random.Generator, height: int, width: int) -> np.n
 
 #: Background generators by name, for :class:`~uni6d_tv.synth.scene.SceneConfig`'s ``background``.
 BACKGROUNDS = {"desaturated": desaturated_image, "noise": noise_image}
-
-
-@dataclass(frozen=True)
-class DepthNoise:
-    """A structured-light depth sensor's errors, applied to clean depth.
-
-    Axial Gaussian noise with the standard deviation Nguyen et al. (2012) measured for the
-    Kinect, ``sigma(z) = sigma_base + sigma_quadratic (z - 0.4)^2`` metres; dropouts at depth
-    edges (pixels whose depth differs from a 4-neighbour's by more than ``edge_threshold``,
-    where structured light loses its pattern) and at random; nothing beyond ``max_depth``.
-
-    Args:
-        sigma_base (float): noise standard deviation at 0.4 m, metres.
-        sigma_quadratic (float): its growth with squared distance beyond 0.4 m, metres / m^2.
-        edge_threshold (float): depth jump (metres) that makes a pixel an edge pixel.
-        edge_dropout (float): probability that an edge pixel loses its depth.
-        random_dropout (float): probability that any pixel loses its depth.
-        max_depth (float): depth range of the sensor, metres.
-    """
-
-    sigma_base: float = 0.0012
-    sigma_quadratic: float = 0.0019
-    edge_threshold: float = 0.02
-    edge_dropout: float = 0.5
-    random_dropout: float = 0.002
-    max_depth: float = 4.0
-
-    @classmethod
-    def none(cls, max_depth: float = 4.0) -> "DepthNoise":
-        """No noise and no dropouts (only the range limit)."""
-        return cls(sigma_base=0.0, sigma_quadratic=0.0, edge_dropout=0.0, random_dropout=0.0, max_depth=max_depth)
-
-    def apply(self, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Noisy copy of ``[H, W]`` clean depth (metres, 0 = missing), float32."""
-        valid = (depth > 0) & (depth <= self.max_depth)
-        noisy = np.where(valid, depth, 0.0).astype(np.float32)
-        sigma = self.sigma_base + self.sigma_quadratic * (noisy - 0.4) ** 2
-        noisy = noisy + (rng.standard_normal(depth.shape, dtype=np.float32) * sigma) * valid
-        padded = np.pad(depth, 1, mode="edge")
-        jump = np.zeros(depth.shape, dtype=np.float32)
-        for dv, du in ((0, 1), (2, 1), (1, 0), (1, 2)):
-            neighbour = padded[dv : dv + depth.shape[0], du : du + depth.shape[1]]
-            jump = np.maximum(jump, np.abs(neighbour - depth))
-        drop = rng.random(depth.shape, dtype=np.float32)
-        edge = jump > self.edge_threshold
-        dropped = (edge & (drop < self.edge_dropout)) | (drop > 1.0 - self.random_dropout)
-        return np.where(valid & ~dropped & (noisy > 0), noisy, 0.0).astype(np.float32)
