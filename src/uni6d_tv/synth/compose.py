@@ -9,20 +9,24 @@ row)`` with integer pixel centres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence, Tuple
 
 import numpy as np
 
-from .objects import SynthObject
-from ..renderer import RaycastRenderer, RenderResult
+from ..renderer import RaycastRenderer, RenderResult, pixel_rays
+from .objects import SynthObject, procedural_objects
+from .realism import camera_effects, sample_lighting, shade
 from .scene import Scene, SceneConfig, sample_scene
 from .sensor import DepthNoise
-from .shading import BACKGROUNDS, lambert
+from .shading import BACKGROUNDS, Appearance, lambert
 
 __all__ = ["SyntheticImage", "ImageSynthesizer", "image_rng"]
 
 _PLANE_TEXTURE_SIZE = 256
+
+# distractor ids are the procedural shapes' ids (1-6) above this offset plus the largest object id
+_DISTRACTOR_ID_OFFSET = 1000
 
 
 def image_rng(seed: int, index: int) -> np.random.Generator:
@@ -78,43 +82,82 @@ class ImageSynthesizer:
         self.seed = seed
         self.scene_config = scene_config
         self.depth_noise = depth_noise
+        realism = scene_config.realism
+        self._distractors = _distractor_objects(max(ids)) if realism is not None and realism.distractors[1] > 0 else []
+        if realism is not None and realism.stable_poses:
+            for obj in self.objects + self._distractors:
+                obj.stable_poses()  # once here, before any worker receives the objects
         self._appearance = {obj.obj_id: obj.appearance for obj in self.objects}
+        self._distractor_triangles = {obj.obj_id: np.asarray(obj.mesh.triangles) for obj in self._distractors}
         self._background = BACKGROUNDS[scene_config.background]
-        self.renderer = RaycastRenderer({obj.obj_id: obj.mesh for obj in self.objects})
+        self.renderer = RaycastRenderer({obj.obj_id: obj.mesh for obj in self.objects + self._distractors})
         self._u = np.arange(self.width, dtype=np.float64)
         self._v = np.arange(self.height, dtype=np.float64)
 
     def __call__(self, index: int) -> SyntheticImage:
         rng = image_rng(self.seed, index)
-        scene = sample_scene(rng, self.objects, self.width, self.height, self.scene_config)
-        render = self.renderer.render(scene.obj_ids, scene.rotations, scene.translations, scene.K, self.width, self.height)
-        light = np.array([0.0, -0.5, -1.0]) + rng.normal(0.0, 1.0, 3) * np.array([0.6, 0.6, 0.3])
-        light /= np.linalg.norm(light)
-        ambient, diffuse = rng.uniform(0.3, 0.55), rng.uniform(0.45, 0.8)
-        tint = rng.uniform(0.85, 1.0, 3).astype(np.float32)
+        scene = sample_scene(rng, self.objects, self.width, self.height, self.scene_config, distractors=self._distractors)
+        render = self.renderer.render(
+            scene.obj_ids + scene.distractor_ids,
+            np.concatenate((scene.rotations, scene.distractor_rotations)),
+            np.concatenate((scene.translations, scene.distractor_translations)),
+            scene.K,
+            self.width,
+            self.height,
+        )
+        realism = self.scene_config.realism
+        if realism is None:
+            light = np.array([0.0, -0.5, -1.0]) + rng.normal(0.0, 1.0, 3) * np.array([0.6, 0.6, 0.3])
+            light /= np.linalg.norm(light)
+            ambient, diffuse = rng.uniform(0.3, 0.55), rng.uniform(0.45, 0.8)
+            tint = rng.uniform(0.85, 1.0, 3).astype(np.float32)
+            plane_level = ambient + diffuse * max(float(scene.plane_normal @ light), 0.0)
+
+            def shade_plane(albedo, rows, cols):
+                return np.clip(albedo * np.float32(plane_level), 0.0, 1.0)
+
+            def shade_object(albedo, normals, rows, cols):
+                return lambert(albedo, normals, light, ambient, diffuse)
+
+        else:
+            lighting = sample_lighting(rng, realism)
+            views = _view_directions(scene.K, self.width, self.height)
+            plane_normal = scene.plane_normal.astype(np.float32)
+
+            def shade_plane(albedo, rows, cols):
+                return shade(albedo, np.broadcast_to(plane_normal, albedo.shape), views[rows, cols], lighting)
+
+            def shade_object(albedo, normals, rows, cols):
+                return shade(albedo, normals, views[rows, cols], lighting)
 
         rgb = np.empty((self.height, self.width, 3), dtype=np.float32)
-        depth_clean = self._render_plane(rng, scene, rgb, light, ambient, diffuse)
+        depth_clean = self._render_plane(rng, scene, rgb, shade_plane)
         background = depth_clean == 0
         if background.any():
             rgb[background] = self._background(rng, self.height, self.width)[background]
         rows, cols = np.nonzero(render.instance >= 0)
         depth_clean[rows, cols] = render.depth[rows, cols]
         instance = render.instance[rows, cols]
-        for index_in_scene, obj_id in enumerate(scene.obj_ids):
+        for index_in_scene, obj_id in enumerate(scene.obj_ids + scene.distractor_ids):
             pick = instance == index_in_scene
             if pick.any():
                 r, c = rows[pick], cols[pick]
-                albedo = self._appearance[obj_id].albedo(render.face_index[r, c], render.barycentrics[r, c])
-                rgb[r, c] = lambert(albedo, render.normals[r, c], light, ambient, diffuse)
-        grain = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, 0.02) * 255)
-        rgb = np.clip(rgb * (tint * 255) + grain + 0.5, 0.0, 255.0).astype(np.uint8)
+                appearance = self._appearance.get(obj_id) or _distractor_appearance(rng, self._distractor_triangles[obj_id])
+                albedo = appearance.albedo(render.face_index[r, c], render.barycentrics[r, c])
+                rgb[r, c] = shade_object(albedo, render.normals[r, c], r, c)
+        if realism is None:
+            grain = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(rng.uniform(0.0, 0.02) * 255)
+            rgb = np.clip(rgb * (tint * 255) + grain + 0.5, 0.0, 255.0).astype(np.uint8)
+        else:
+            rgb = np.clip(camera_effects(rgb, rng, realism) * 255 + 0.5, 0.0, 255.0).astype(np.uint8)
         depth = self.depth_noise.apply(depth_clean, rng, scene.K)
+        if scene.distractor_ids:
+            render = _without_distractors(render, len(scene.obj_ids))
         return SyntheticImage(rgb=rgb, depth=depth, depth_clean=depth_clean, scene=scene, render=render)
 
-    def _render_plane(self, rng, scene: Scene, rgb, light, ambient, diffuse) -> np.ndarray:
-        """Shade the textured ground plane into ``rgb`` in place; return its depth (0 off the plane
-        or beyond the sensor's range)."""
+    def _render_plane(self, rng, scene: Scene, rgb, shade_plane) -> np.ndarray:
+        """Shade the textured ground plane into ``rgb`` in place with ``shade_plane(albedo, rows,
+        cols)``; return its depth (0 off the plane or beyond the sensor's range)."""
         # the ray z K^-1 [u, v, 1] meets the plane n . (x - p) = 0 at z = (n . p) / (n^T K^-1 [u, v, 1]),
         # whose denominator is affine in (u, v)
         K_inv = np.linalg.inv(scene.K)
@@ -136,6 +179,40 @@ class ImageSynthesizer:
         for axis in range(2):
             world = zs * (to_world[axis, 0] * cols + to_world[axis, 1] * rows + to_world[axis, 2]) - offset[axis]
             texels.append((np.mod(world / period, 1.0) * _PLANE_TEXTURE_SIZE).astype(np.int64).clip(0, _PLANE_TEXTURE_SIZE - 1))
-        shade = ambient + diffuse * max(float(scene.plane_normal @ light), 0.0)
-        rgb[rows, cols] = np.clip(texture[texels[1], texels[0]] * np.float32(shade), 0.0, 1.0)
+        rgb[rows, cols] = shade_plane(texture[texels[1], texels[0]], rows, cols)
         return depth
+
+
+def _distractor_objects(max_id: int) -> list:
+    """The procedural shapes as distractors, with ids above every object's."""
+    return [replace(obj, obj_id=max_id + _DISTRACTOR_ID_OFFSET + obj.obj_id) for obj in procedural_objects()]
+
+
+def _distractor_appearance(rng: np.random.Generator, triangles: np.ndarray) -> Appearance:
+    """A fresh two-tone pattern in a random colour on ``[F, 3, 3]`` triangles, so that distractors
+    never look like one object."""
+    size = float(np.linalg.norm(np.ptp(triangles.reshape(-1, 3), axis=0)))
+    color = rng.integers(0, 256, 3).astype(np.uint8)
+    return Appearance.procedural(triangles, color, seed=int(rng.integers(2**31)), size=size, cycles=rng.uniform(1.0, 4.0))
+
+
+def _view_directions(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``[H, W, 3]`` float32 unit vectors from each pixel's surface point towards the camera."""
+    vs, us = np.mgrid[0:height, 0:width]
+    rays = pixel_rays(K, us.ravel(), vs.ravel()).reshape(height, width, 3)
+    return (-rays / np.linalg.norm(rays, axis=2, keepdims=True)).astype(np.float32)
+
+
+def _without_distractors(render: RenderResult, count: int) -> RenderResult:
+    """The labels of the first ``count`` (annotated) objects only: distractor pixels become background
+    in every label, but keep their depth (they are in the scene)."""
+    extra = render.instance >= count
+    return RenderResult(
+        depth=render.depth,
+        instance=np.where(extra, -1, render.instance).astype(render.instance.dtype),
+        obj_coords=np.where(extra[..., None], 0.0, render.obj_coords).astype(np.float32),
+        face_index=np.where(extra, -1, render.face_index).astype(np.int32),
+        barycentrics=np.where(extra[..., None], 0.0, render.barycentrics).astype(np.float32),
+        normals=np.where(extra[..., None], 0.0, render.normals).astype(np.float32),
+        silhouettes=render.silhouettes[:count],
+    )

@@ -12,10 +12,10 @@ import json
 import os
 import shutil
 import sys
-from dataclasses import asdict
 from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
+import numpy as np
 from tqdm import tqdm
 
 from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE, ImageWriter, write_camera, write_models, write_scene_json
@@ -137,7 +137,8 @@ def generate_dataset(
     # built here first so that bad objects fail before any worker starts
     _init_worker(*init_args)
     write_models(out_dir, objects)
-    write_camera(out_dir, default_intrinsics(width, height, scene_config.focal), width, height)
+    K = default_intrinsics(width, height, scene_config.focal) if scene_config.intrinsics is None else scene_config.intrinsics
+    write_camera(out_dir, np.asarray(K, dtype=np.float64).reshape(3, 3), width, height)
     _write_info(out_dir, objects, num_images, (width, height), seed, scene_config, depth_noise, split)
 
     bar = tqdm(total=num_images, desc="uni6d synth", unit="img", disable=not progress, file=sys.stderr)
@@ -174,7 +175,7 @@ def _write_info(out_dir, objects, num_images, size, seed, scene_config, depth_no
         "depth_scale": DEPTH_SCALE,
         "units": "BOP: millimetres in the JSON files and models; depth png * depth_scale = mm",
         "objects": {str(obj.obj_id): obj.name for obj in objects},
-        "scene_config": asdict(scene_config),
+        "scene_config": scene_config.settings(),
         "depth_noise": depth_noise.settings(),
     }
     (out_dir / "synth_info.json").write_text(json.dumps(info, indent=2))

@@ -38,6 +38,7 @@ __all__ = [
     "YCBV_SYMMETRIC_NAMES",
     "PATTERN_CYCLES",
     "MESH_SUFFIXES",
+    "MIN_STABLE_PROBABILITY",
     "default_objects",
     "ycb_objects",
     "procedural_objects",
@@ -67,6 +68,9 @@ TEXTURES = ("pattern", "gradient")
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl")
 
+#: Stable resting poses less likely than this are not drawn (:meth:`SynthObject.stable_poses`).
+MIN_STABLE_PROBABILITY = 0.005
+
 # a bounding-box diagonal above this many units means the meshes are not in metres
 _MM_DETECTION_DIAGONAL = 3.0
 
@@ -84,7 +88,8 @@ class SynthObject:
             flattened row-major 4x4 matrices with translations in mm, ``symmetries_continuous``
             as ``{"axis", "offset"}`` with offsets in mm); empty when unknown.
 
-    ``hull_vertices`` (``[M, 3]``, the mesh's convex-hull vertices) is computed on construction.
+    ``hull_vertices`` (``[M, 3]``, the mesh's convex-hull vertices) is computed on construction,
+    :meth:`stable_poses` on first use (and kept, so worker processes receive it).
     """
 
     obj_id: int
@@ -93,6 +98,25 @@ class SynthObject:
     appearance: Appearance
     symmetries: Dict[str, list] = field(default_factory=dict)
     hull_vertices: np.ndarray = field(init=False, repr=False)
+    _stable_poses: Optional[Tuple[np.ndarray, np.ndarray]] = field(default=None, init=False, repr=False)
+
+    def stable_poses(self) -> Tuple[np.ndarray, np.ndarray]:
+        """The rotations that rest the object on a plane ``z = 0`` (``+z`` up), and how likely each is.
+
+        These are the stable poses of its convex hull with uniform density (trimesh's
+        ``compute_stable_poses``: the hull faces that its centre of mass projects into,
+        weighted by the solid angle each subtends from it); poses below
+        :data:`MIN_STABLE_PROBABILITY` are left out.
+
+        Returns:
+            tuple: ``[P, 3, 3]`` object-to-world rotations and ``[P]`` probabilities summing to 1.
+        """
+        if self._stable_poses is None:
+            hull = trimesh.Trimesh(self.hull_vertices, process=True).convex_hull
+            transforms, probabilities = trimesh.poses.compute_stable_poses(hull, center_mass=hull.center_mass)
+            keep = probabilities >= min(MIN_STABLE_PROBABILITY, probabilities.max())
+            self._stable_poses = (transforms[keep, :3, :3], probabilities[keep] / probabilities[keep].sum())
+        return self._stable_poses
 
     def __post_init__(self):
         # the extreme points decide how the object rests, its footprint and its diameter

@@ -7,12 +7,13 @@ object poses are object-to-camera, ``x_cam = R x_obj + t``, in metres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Sequence, Tuple
+from dataclasses import asdict, dataclass, field
+from typing import Optional, Sequence, Tuple
 
 import numpy as np
 
 from .objects import SynthObject
+from .realism import Realism
 from .shading import BACKGROUNDS
 
 __all__ = ["SceneConfig", "Scene", "look_at", "default_intrinsics", "sample_scene"]
@@ -34,8 +35,15 @@ class SceneConfig:
             principal point by up to 3 % of the image size.
         background (str): the texture of the ground plane and of what lies beyond it, a key
             of :data:`~uni6d_tv.synth.shading.BACKGROUNDS`: ``"desaturated"`` (nearly grey,
-            finer than the objects' patterns, so that objects stand out) or ``"noise"``
-            (smooth noise between two random colours, as saturated as the objects).
+            finer than the objects' patterns, so that objects stand out), ``"noise"``
+            (smooth noise between two random colours, as saturated as the objects) or
+            ``"surfaces"`` (wood, tiles, fabric or plaster in muted colours, like a room's).
+        intrinsics (tuple, optional): the target camera's ``[3, 3]`` intrinsics, row-major
+            9 floats, for the image size generated (e.g. from
+            :func:`~uni6d_tv.synth.camera.read_camera`); replaces ``focal``.
+        realism (Realism, optional): lights, highlights, distractors, stable resting poses
+            and camera effects (:class:`~uni6d_tv.synth.realism.Realism`); None: one light,
+            Lambert shading, objects on a face of their bounding box.
     """
 
     objects_per_image: Tuple[int, int] = (3, 6)
@@ -46,6 +54,8 @@ class SceneConfig:
     focal: float = 0.9
     random_intrinsics: bool = False
     background: str = "desaturated"
+    intrinsics: Optional[Tuple[float, ...]] = None
+    realism: Optional[Realism] = None
 
     def __post_init__(self):
         if self.background not in BACKGROUNDS:
@@ -61,6 +71,20 @@ class SceneConfig:
             )
         if self.focal <= 0 or self.spread < 0:
             raise ValueError(f"focal must be positive and spread non-negative, got {self.focal}, {self.spread}")
+        if self.intrinsics is not None:
+            K = np.asarray(self.intrinsics, dtype=np.float64)
+            if K.shape != (9,) or not np.isfinite(K).all() or K[0] <= 0 or K[4] <= 0:
+                raise ValueError(f"intrinsics must be 9 finite numbers (a row-major 3x3 K, positive focal lengths), "
+                                 f"got {self.intrinsics}")  # fmt: skip
+
+    def settings(self) -> dict:
+        """The fields as a JSON-ready dict, without ``intrinsics`` and ``realism`` when unset (so
+        the record of a run without them reads as before they existed)."""
+        values = asdict(self)
+        for name in ("intrinsics", "realism"):
+            if values[name] is None:
+                values.pop(name)
+        return values
 
 
 @dataclass
@@ -75,6 +99,9 @@ class Scene:
         plane_normal (ndarray): ``[3]`` the ground plane's unit up-normal in the camera frame.
         plane_point (ndarray): ``[3]`` the camera-frame position of the world origin (on the plane).
         world_to_camera (ndarray): ``[4, 4]`` the camera pose ``x_cam = T x_world``.
+        distractor_ids (list[int]): ids of the unannotated distractor objects.
+        distractor_rotations (ndarray): ``[D, 3, 3]`` their object-to-camera rotations.
+        distractor_translations (ndarray): ``[D, 3]`` their object-to-camera translations, metres.
     """
 
     obj_ids: list
@@ -84,6 +111,9 @@ class Scene:
     plane_normal: np.ndarray
     plane_point: np.ndarray
     world_to_camera: np.ndarray
+    distractor_ids: list = field(default_factory=list)
+    distractor_rotations: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    distractor_translations: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -129,11 +159,20 @@ _RESTING = [
 ]
 
 
-def _place_objects(rng: np.random.Generator, objects: Sequence[SynthObject], spread: float):
-    """World poses of objects resting on ``z = 0`` without overlapping footprints (when possible)."""
+def _resting_rotation(rng: np.random.Generator, obj: SynthObject, stable: bool) -> np.ndarray:
+    yaw = _axis_rotation(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi))
+    if not stable:
+        return yaw @ _RESTING[rng.integers(len(_RESTING))]
+    rotations, probabilities = obj.stable_poses()
+    return yaw @ rotations[rng.choice(len(rotations), p=probabilities)]
+
+
+def _place_objects(rng: np.random.Generator, objects: Sequence[SynthObject], spread: float, stable: bool = False):
+    """World poses of objects resting on ``z = 0`` without overlapping footprints (when possible):
+    in their stable poses, or with ``stable=False`` on a face of their bounding box."""
     placed = []  # (R_world, t_world, xy, radius)
     for obj in objects:
-        R = _axis_rotation(np.array([0, 0, 1.0]), rng.uniform(0, 2 * np.pi)) @ _RESTING[rng.integers(len(_RESTING))]
+        R = _resting_rotation(rng, obj, stable)
         vertices = obj.hull_vertices @ R.T
         footprint_centre = (vertices[:, :2].max(0) + vertices[:, :2].min(0)) / 2
         radius = float(np.linalg.norm(vertices[:, :2] - footprint_centre, axis=1).max())
@@ -148,7 +187,13 @@ def _place_objects(rng: np.random.Generator, objects: Sequence[SynthObject], spr
 
 
 def sample_scene(
-    rng: np.random.Generator, objects: Sequence[SynthObject], width: int, height: int, config: SceneConfig
+    rng: np.random.Generator,
+    objects: Sequence[SynthObject],
+    width: int,
+    height: int,
+    config: SceneConfig,
+    *,
+    distractors: Sequence[SynthObject] = (),
 ) -> Scene:
     """Draw a random scene: a subset of ``objects`` on the plane and a camera over the hemisphere.
 
@@ -158,6 +203,8 @@ def sample_scene(
         width (int): image width in pixels.
         height (int): image height in pixels.
         config (SceneConfig): the sampling ranges.
+        distractors (Sequence[SynthObject]): unannotated objects to draw
+            ``config.realism.distractors`` from (with repeats), placed among the objects.
 
     Returns:
         Scene: poses in the camera frame, intrinsics and the plane.
@@ -165,7 +212,13 @@ def sample_scene(
     low, high = config.objects_per_image
     count = min(int(rng.integers(low, high + 1)), len(objects))
     chosen = [objects[i] for i in rng.choice(len(objects), size=count, replace=False)]
-    placed = _place_objects(rng, chosen, config.spread)
+    extras = []
+    if config.realism is not None and distractors:
+        low, high = config.realism.distractors
+        extras = [distractors[i] for i in rng.integers(0, len(distractors), int(rng.integers(low, high + 1)))]
+    stable = config.realism is not None and config.realism.stable_poses
+    placed = _place_objects(rng, chosen + extras, config.spread, stable)
+    placed, placed_extras = placed[: len(chosen)], placed[len(chosen) :]
 
     centroid = np.mean([p[2] for p in placed], axis=0)
     target = np.array([centroid[0], centroid[1], 0.0]) + np.append(rng.normal(0, 0.02, 2), rng.uniform(0.0, 0.05))
@@ -179,7 +232,10 @@ def sample_scene(
     R_wc = roll @ look_at(eye, target)
     t_wc = -R_wc @ eye
 
-    K = default_intrinsics(width, height, config.focal)
+    if config.intrinsics is not None:
+        K = np.asarray(config.intrinsics, dtype=np.float64).reshape(3, 3).copy()
+    else:
+        K = default_intrinsics(width, height, config.focal)
     if config.random_intrinsics:
         K[0, 0] *= rng.uniform(0.8, 1.2)
         K[1, 1] = K[0, 0] * rng.uniform(0.98, 1.02)
@@ -188,6 +244,13 @@ def sample_scene(
 
     rotations = np.stack([R_wc @ R for R, *_ in placed])
     translations = np.stack([R_wc @ t + t_wc for _, t, *_ in placed])
+    extra_poses = {}
+    if placed_extras:
+        extra_poses = dict(
+            distractor_ids=[obj.obj_id for obj in extras],
+            distractor_rotations=np.stack([R_wc @ R for R, *_ in placed_extras]),
+            distractor_translations=np.stack([R_wc @ t + t_wc for _, t, *_ in placed_extras]),
+        )
     world_to_camera = np.eye(4)
     world_to_camera[:3, :3], world_to_camera[:3, 3] = R_wc, t_wc
     return Scene(
@@ -198,4 +261,5 @@ def sample_scene(
         plane_normal=R_wc[:, 2].copy(),
         plane_point=t_wc,
         world_to_camera=world_to_camera,
+        **extra_poses,
     )

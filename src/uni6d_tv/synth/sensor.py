@@ -7,7 +7,7 @@ The model is physical and has few parameters, each one effect of a structured-li
   (the form Nguyen et al. (2012) measured for the Kinect);
 * dropouts at depth discontinuities, where the projected pattern is occluded or smeared: a
   pixel at distance ``d`` pixels from a depth jump loses its depth with probability
-  ``edge_dropout * exp(-d / edge_width)``;
+  ``edge_dropout * exp(-d^2 / (2 edge_width^2))``;
 * dropouts at grazing angles, where the pattern is stretched out of recognition: with
   probability ``grazing_dropout * (1 - cos / grazing_cos)`` when the cosine between the surface
   normal and the viewing ray is below ``grazing_cos``;
@@ -59,8 +59,8 @@ class DepthNoise:
         edge_dropout (float): probability that an edge pixel loses its depth.
         random_dropout (float): probability that any pixel loses its depth.
         max_depth (float): depth range of the sensor, metres.
-        edge_width (float): decay length (pixels) of the edge dropout away from the jump;
-            0: only the edge pixels themselves.
+        edge_width (float): width (pixels, the standard deviation of its Gaussian falloff) of
+            the band of edge dropouts about a jump; 0: only the edge pixels themselves.
         grazing_cos (float): cosine of incidence below which dropouts start.
         grazing_dropout (float): dropout probability at a tangent view (cosine 0); 0: off.
         hole_fraction (float): fraction of the image covered by holes; 0: off.
@@ -108,16 +108,16 @@ class DepthNoise:
         """The model fitted to real YCB-Video frames (an Asus Xtion at 0.5-1.1 m), by
         ``benchmarks/fit_sensor_model.py``."""
         return cls(
-            sigma_base=0.0011,
-            sigma_quadratic=0.0046,
+            sigma_base=0.00103,
+            sigma_quadratic=0.00416,
             edge_threshold=0.02,
-            edge_dropout=0.45,
+            edge_dropout=0.5,
             random_dropout=0.002,
             edge_width=3.0,
             grazing_cos=0.45,
-            grazing_dropout=0.6,
-            hole_fraction=0.015,
-            hole_size=5.0,
+            grazing_dropout=0.8,
+            hole_fraction=0.0045,
+            hole_size=2.8,
             depth_step=0.001,
             misalignment=2.0,
         )
@@ -162,7 +162,7 @@ class DepthNoise:
         drop = rng.random(depth.shape, dtype=np.float32)
         if self.edge_width > 0:
             distance = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3)
-            dropout = self.edge_dropout * np.exp(-distance / np.float32(self.edge_width))
+            dropout = self.edge_dropout * np.exp(-0.5 * (distance / np.float32(self.edge_width)) ** 2)
         else:
             dropout = self.edge_dropout * edge
         if self.grazing_dropout > 0:

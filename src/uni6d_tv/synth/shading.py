@@ -17,7 +17,16 @@ import numpy as np
 # soft edges, which read as markings rather than as shading
 _PATTERN_GAIN = 6.0
 
-__all__ = ["Appearance", "sample_bilinear", "lambert", "smooth_noise", "noise_image", "desaturated_image", "BACKGROUNDS"]
+__all__ = [
+    "Appearance",
+    "sample_bilinear",
+    "lambert",
+    "smooth_noise",
+    "noise_image",
+    "desaturated_image",
+    "surface_image",
+    "BACKGROUNDS",
+]
 
 
 @dataclass
@@ -303,5 +312,47 @@ def desaturated_image(rng: np.random.Generator, height: int, width: int) -> np.n
     return np.clip(grey * (1 - saturation + saturation * 2 * tint) + grain, 0.0, 1.0)
 
 
+# muted colours of room surfaces: wood, stone, fabric, paint (RGB in [0, 1])
+_SURFACE_COLORS = np.array(
+    [[0.55, 0.38, 0.22], [0.72, 0.56, 0.38], [0.35, 0.24, 0.15], [0.62, 0.62, 0.6], [0.82, 0.8, 0.75],
+     [0.3, 0.32, 0.35], [0.45, 0.5, 0.42], [0.4, 0.3, 0.35], [0.9, 0.88, 0.82], [0.2, 0.2, 0.22]],
+    dtype=np.float32,
+)  # fmt: skip
+
+
+def surface_image(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    """A random room surface: wood grain, tiles, woven fabric or painted plaster, in muted colours.
+
+    Returns:
+        ndarray: ``[height, width, 3]`` float32 RGB in [0, 1].
+    """
+    base = _SURFACE_COLORS[rng.integers(len(_SURFACE_COLORS))] * np.float32(rng.uniform(0.8, 1.15))
+    other = _SURFACE_COLORS[rng.integers(len(_SURFACE_COLORS))]
+    vs, us = np.mgrid[0:height, 0:width].astype(np.float32)
+    scale = np.float32(max(height, width))
+    kind = rng.integers(4)
+    if kind == 0:  # wood: rings along one axis, warped by smooth noise
+        angle = rng.uniform(0, np.pi)
+        along = (np.cos(angle) * us + np.sin(angle) * vs) / scale
+        warp = smooth_noise(rng, height, width, cells=(2, 5))
+        rings = 0.5 + 0.5 * np.sin(2 * np.pi * (rng.uniform(8, 25) * along + 3.0 * warp))
+        value = 0.75 + 0.25 * rings**3
+    elif kind == 1:  # tiles: a grid with darker grout and a shade per tile
+        size = rng.uniform(0.08, 0.25) * scale
+        grout = np.minimum(np.mod(us, size), np.mod(vs, size)) < max(1.0, 0.04 * size)
+        tiles = rng.uniform(0.85, 1.05, (int(height / size) + 2, int(width / size) + 2)).astype(np.float32)
+        value = tiles[(vs // size).astype(np.int64), (us // size).astype(np.int64)] * np.where(grout, 0.55, 1.0)
+    elif kind == 2:  # woven fabric: two fine crossing threads
+        period = rng.uniform(3.0, 8.0)
+        weave = np.sin(2 * np.pi * us / period) * np.sin(2 * np.pi * vs / period)
+        value = 0.85 + 0.1 * weave + 0.08 * smooth_noise(rng, height, width, cells=(4, 16))
+    else:  # painted plaster: low, smooth relief
+        value = 0.85 + 0.15 * smooth_noise(rng, height, width, cells=(6, 24, 96))
+    blend = np.float32(rng.uniform(0.0, 0.3)) * smooth_noise(rng, height, width, cells=(2, 4))[..., None]
+    color = base * (1 - blend) + other * blend
+    grain = rng.standard_normal((height, width, 1), dtype=np.float32) * np.float32(0.02)
+    return np.clip(color * value[..., None].astype(np.float32) + grain, 0.0, 1.0).astype(np.float32)
+
+
 #: Background generators by name, for :class:`~uni6d_tv.synth.scene.SceneConfig`'s ``background``.
-BACKGROUNDS = {"desaturated": desaturated_image, "noise": noise_image}
+BACKGROUNDS = {"desaturated": desaturated_image, "noise": noise_image, "surfaces": surface_image}
