@@ -112,9 +112,10 @@ def read_camera(path: str | Path, *, image_id: Optional[int] = None) -> TargetCa
         if not isinstance(entry, dict) or "cam_K" not in entry:
             raise ValueError(f"{path} image {im_id}: expected an object with 'cam_K' (9 numbers, row-major)")
         try:
-            K = _checked_K(np.asarray(entry["cam_K"], dtype=np.float64).reshape(3, 3), f"{path} image {im_id}")
+            numbers = np.asarray(entry["cam_K"], dtype=np.float64).reshape(3, 3)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{path} image {im_id}: 'cam_K' must be 9 numbers, row-major: {exc}") from exc
+        K = _checked_K(numbers, f"{path} image {im_id}")
         size = _bop_size(path.parent, im_id)
         if size is None:
             raise ValueError(f"{path}: no rgb/ or gray/ image {im_id:06d} beside it, nor a camera*.json with "
