@@ -31,6 +31,7 @@ import argparse
 import itertools
 from dataclasses import replace
 from pathlib import Path
+from typing import Optional, Sequence
 
 import cv2
 import numpy as np
@@ -49,12 +50,14 @@ _INNER = 4  # pixels: "inside" for the grazing-angle rates, away from the edge d
 _HISTOGRAM_MM = np.arange(-15.0, 15.5, 1.0)
 
 
-def load_frames(root: Path):
-    """Per real frame: real depth, clean depth, silhouette, distance to its edge, incidence cosine, K."""
+def load_frames(root: Path, per_video: Optional[int] = None):
+    """Per real frame (the first ``per_video`` of each video): real depth, clean depth,
+    silhouette, distance to its edge, incidence cosine, K."""
     classes = (root.parent / "classes.txt").read_text().split()
     meshes = {}
     frames = []
-    for meta_path in sorted(root.glob("*/*-meta.mat")):
+    paths = [p for video in sorted(root.iterdir()) if video.is_dir() for p in sorted(video.glob("*-meta.mat"))[:per_video]]
+    for meta_path in paths:
         stem = str(meta_path)[: -len("-meta.mat")]
         meta = scipy.io.loadmat(str(meta_path))
         ids = [int(i) for i in meta["cls_indexes"].reshape(-1)]
@@ -122,7 +125,7 @@ def distances(real_stats, synthetic_stats, rng):
 def fit(frames, seed: int) -> DepthNoise:
     """Each effect from its own measurement, then the edge and grazing dropouts by grid search."""
     values = np.unique(np.concatenate([f["real"][f["real"] > 0] for f in frames]))
-    step = float(np.round(np.diff(values).min(), 6))
+    step = round(float(np.diff(values).min()), 6)
 
     spreads, depths = [], []
     for frame in frames:
@@ -210,10 +213,10 @@ def draw(path: Path, real_stats, synthetic: dict) -> None:
     centres = (_HISTOGRAM_MM[:-1] + _HISTOGRAM_MM[1:]) / 2
     everything = {"real": real_stats, **synthetic}
     hist = {name: histogram(s[0]) for name, s in everything.items()}
-    panel(0, "sensor - GT depth on the masks, -15..15 mm", centres, hist, max(h.max() for h in hist.values()) * 1.05, "")
-    panel(1, "missing rate vs px from edge, 1..11+", np.arange(len(_DISTANCE_BINS) - 1),
+    panel(0, "sensor - GT depth in the masks, -15..15 mm", centres, hist, max(h.max() for h in hist.values()) * 1.05, "")
+    panel(1, "missing 0..50 % vs px from edge: 1 2 3 4 6 11+", np.arange(len(_DISTANCE_BINS) - 1),
           {name: s[2] for name, s in everything.items()}, 0.5, "")  # fmt: skip
-    panel(2, "missing rate vs cos(incidence), 0..1", (np.array(_COSINE_BINS[:-1]) + np.array(_COSINE_BINS[1:])) / 2,
+    panel(2, "missing 0..50 % vs cos(incidence) 0..1", (np.array(_COSINE_BINS[:-1]) + np.array(_COSINE_BINS[1:])) / 2,
           {name: s[3] for name, s in everything.items()}, 0.5, "")  # fmt: skip
     for column, name in enumerate(everything):  # the legend
         cv2.putText(canvas, name, (margin + 120 * column, canvas.shape[0] - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
@@ -222,15 +225,16 @@ def draw(path: Path, real_stats, synthetic: dict) -> None:
     cv2.imwrite(str(path), canvas)
 
 
-def main() -> None:
+def main(argv: Optional[Sequence[str]] = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--frames", type=Path, default=REPO_ROOT.parent / "shared" / "data" / "ycbv" / "real_video")
     parser.add_argument("--png", type=Path, default=REPO_ROOT / "benchmarks" / "results" / "sensor_model.png")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames-per-video", type=int, default=None, help="the first N frames of each video (default all)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu", help=argparse.SUPPRESS)
-    args, _ = start_run(parser)
-    frames = load_frames(args.frames)
+    args, _ = start_run(parser, argv)
+    frames = load_frames(args.frames, args.frames_per_video)
     fit_frames, report_frames = frames[0::2], frames[1::2]
     fitted = fit(fit_frames, args.seed)
     print("fitted on", len(fit_frames), "frames:", fitted.settings())

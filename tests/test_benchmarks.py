@@ -146,3 +146,33 @@ def test_bench_memory_reports_both_modes(capsys):
     assert "peak RSS (VmHWM) during the calls minus RSS (VmRSS) before them" in out
     for mode in ("inference", "training"):
         assert re.search(rf"^{mode} +\d+\.\d +\d+\.\d +\d\.\d{{3}}", out, re.M), out
+
+
+REAL_VIDEO = REPO.parent / "shared" / "data" / "ycbv" / "real_video"
+needs_real_video = pytest.mark.skipif(not REAL_VIDEO.is_dir(), reason=f"reference data {REAL_VIDEO} is not present")
+
+
+@needs_real_video
+def test_fit_sensor_model_prints_the_fit_and_the_distances(tmp_path, capsys):
+    import fit_sensor_model
+
+    png = tmp_path / "sensor.png"
+    fit_sensor_model.main(["--frames-per-video", "2", "--png", str(png)])
+    out = capsys.readouterr().out
+    assert out.startswith("command: ") and "fitted on 2 frames:" in out
+    for name in ("DepthNoise()", "fitted"):
+        assert re.search(rf"^{re.escape(name)} +\d+\.\d\d mm +\d+\.\d\d mm +\d+\.\d pt +\d+\.\d pt", out, re.MULTILINE), name
+    assert "missing rate (%) by px from the edge" in out
+    image = __import__("cv2").imread(str(png))
+    assert image is not None and image.shape[1] > 600
+
+
+@needs_real_video
+def test_synth_realism_prints_time_and_occlusion(capsys):
+    import synth_realism
+
+    synth_realism.main(["--images", "1", "--texture-size", "64"])
+    out = capsys.readouterr().out
+    assert out.startswith("command: ")
+    for name in ("real", "realistic", "plain"):
+        assert re.search(rf"^{name} .*\d\.\d\d \d\.\d\d \d\.\d\d \(\d\.\d\d\), \d+ instances", out, re.MULTILINE), name

@@ -96,7 +96,8 @@ class ImageSynthesizer:
 
     def __call__(self, index: int) -> SyntheticImage:
         rng = image_rng(self.seed, index)
-        scene = sample_scene(rng, self.objects, self.width, self.height, self.scene_config, distractors=self._distractors)
+        config = self.scene_config
+        scene = sample_scene(rng, self.objects, self.width, self.height, config, distractors=self._distractors)
         render = self.renderer.render(
             scene.obj_ids + scene.distractor_ids,
             np.concatenate((scene.rotations, scene.distractor_rotations)),
@@ -105,7 +106,7 @@ class ImageSynthesizer:
             self.width,
             self.height,
         )
-        realism = self.scene_config.realism
+        realism = config.realism
         if realism is None:
             light = np.array([0.0, -0.5, -1.0]) + rng.normal(0.0, 1.0, 3) * np.array([0.6, 0.6, 0.3])
             light /= np.linalg.norm(light)
@@ -142,7 +143,9 @@ class ImageSynthesizer:
             pick = instance == index_in_scene
             if pick.any():
                 r, c = rows[pick], cols[pick]
-                appearance = self._appearance.get(obj_id) or _distractor_appearance(rng, self._distractor_triangles[obj_id])
+                appearance = self._appearance.get(obj_id)
+                if appearance is None:
+                    appearance = _distractor_appearance(rng, self._distractor_triangles[obj_id])
                 albedo = appearance.albedo(render.face_index[r, c], render.barycentrics[r, c])
                 rgb[r, c] = shade_object(albedo, render.normals[r, c], r, c)
         if realism is None:
@@ -193,7 +196,8 @@ def _distractor_appearance(rng: np.random.Generator, triangles: np.ndarray) -> A
     never look like one object."""
     size = float(np.linalg.norm(np.ptp(triangles.reshape(-1, 3), axis=0)))
     color = rng.integers(0, 256, 3).astype(np.uint8)
-    return Appearance.procedural(triangles, color, seed=int(rng.integers(2**31)), size=size, cycles=rng.uniform(1.0, 4.0))
+    seed, cycles = int(rng.integers(2**31)), rng.uniform(1.0, 4.0)
+    return Appearance.procedural(triangles, color, seed=seed, size=size, cycles=cycles)
 
 
 def _view_directions(K: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -137,8 +137,11 @@ def generate_dataset(
     # built here first so that bad objects fail before any worker starts
     _init_worker(*init_args)
     write_models(out_dir, objects)
-    K = default_intrinsics(width, height, scene_config.focal) if scene_config.intrinsics is None else scene_config.intrinsics
-    write_camera(out_dir, np.asarray(K, dtype=np.float64).reshape(3, 3), width, height)
+    if scene_config.intrinsics is None:
+        K = default_intrinsics(width, height, scene_config.focal)
+    else:
+        K = np.asarray(scene_config.intrinsics, dtype=np.float64).reshape(3, 3)
+    write_camera(out_dir, K, width, height)
     _write_info(out_dir, objects, num_images, (width, height), seed, scene_config, depth_noise, split)
 
     bar = tqdm(total=num_images, desc="uni6d synth", unit="img", disable=not progress, file=sys.stderr)

@@ -79,9 +79,12 @@ class Realism:
         if not (isinstance(self.lights[0], int) and 1 <= self.lights[0] <= self.lights[1]):
             raise ValueError(f"lights must be an integer (min, max) range with 1 <= min <= max, got {self.lights}")
         if not (isinstance(self.distractors[0], int) and 0 <= self.distractors[0] <= self.distractors[1]):
-            raise ValueError(f"distractors must be an integer (min, max) range with 0 <= min <= max, got {self.distractors}")
-        for name in ("ambient", "light_level", "specular", "shininess", "blur", "motion_blur", "shot_noise", "read_noise"):
+            raise ValueError(
+                f"distractors must be an integer (min, max) range with 0 <= min <= max, got {self.distractors}"
+            )
+        for name in ("ambient", "light_level", "specular", "shininess", "blur", "motion_blur", "shot_noise"):
             _check_range(name, getattr(self, name))
+        _check_range("read_noise", self.read_noise)
         for name in ("light_tint", "brightness", "contrast", "saturation", "white_balance"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
@@ -148,7 +151,8 @@ def _motion_kernel(length: float, angle: float) -> np.ndarray:
     kernel = np.zeros((size, size), dtype=np.float32)
     centre = (size - 1) / 2
     dx, dy = np.cos(angle) * length / 2, np.sin(angle) * length / 2
-    cv2.line(kernel, (int(round(centre - dx)), int(round(centre - dy))), (int(round(centre + dx)), int(round(centre + dy))), 1.0, 1)
+    start, end = (int(round(centre - dx)), int(round(centre - dy))), (int(round(centre + dx)), int(round(centre + dy)))
+    cv2.line(kernel, start, end, 1.0, 1)
     return kernel / kernel.sum()
 
 

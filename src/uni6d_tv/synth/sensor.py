@@ -94,9 +94,13 @@ class DepthNoise:
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not (self.max_depth > 0 and self.hole_size >= 1.0):
-            raise ValueError(f"max_depth must be positive and hole_size at least 1 pixel, got {self.max_depth}, {self.hole_size}")
+            raise ValueError(
+                f"max_depth must be positive and hole_size at least 1 pixel, got {self.max_depth}, {self.hole_size}"
+            )
         if self.grazing_dropout > 0 and self.grazing_cos <= 0:
-            raise ValueError(f"grazing_dropout {self.grazing_dropout} needs a positive grazing_cos, got {self.grazing_cos}")
+            raise ValueError(
+                f"grazing_dropout {self.grazing_dropout} needs a positive grazing_cos, got {self.grazing_cos}"
+            )
 
     @classmethod
     def none(cls, max_depth: float = 4.0) -> "DepthNoise":
