@@ -219,3 +219,17 @@ def test_synth_cli_needs_a_size_or_a_camera(tmp_path, capsys):
         main(["synth", "--out", str(tmp_path / "out"), "--num-images", "1", "--workers", "1"])
     assert exc.value.code == 2
     assert "--size WxH, or a camera file with --camera" in capsys.readouterr().err
+
+
+def test_realistic_datasets_are_the_same_whatever_the_workers(tmp_path):
+    from uni6d_tv.synth.generate import generate_dataset
+
+    config = SceneConfig(objects_per_image=(1, 2), realism=Realism(distractors=(1, 1)), background="surfaces")
+    kwargs = dict(num_images=2, size=(64, 48), objects=procedural_objects()[:2], seed=5, scene_config=config,
+                  depth_noise=DepthNoise.structured_light(), progress=False)  # fmt: skip
+    generate_dataset(tmp_path / "one", workers=1, **kwargs)
+    generate_dataset(tmp_path / "two", workers=2, **kwargs)
+    files = sorted(p.relative_to(tmp_path / "one") for p in (tmp_path / "one").rglob("*") if p.is_file())
+    assert any("rgb" in f.parts for f in files)
+    for name in files:
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name

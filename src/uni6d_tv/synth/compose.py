@@ -187,8 +187,10 @@ class ImageSynthesizer:
 
 
 def _distractor_objects(max_id: int) -> list:
-    """The procedural shapes as distractors, with ids above every object's."""
-    return [replace(obj, obj_id=max_id + _DISTRACTOR_ID_OFFSET + obj.obj_id) for obj in procedural_objects()]
+    """The procedural shapes as distractors, with ids above every object's; not the sphere,
+    whose stable poses (any point) take seconds to find in every worker process."""
+    shapes = [obj for obj in procedural_objects() if obj.name != "sphere"]
+    return [replace(obj, obj_id=max_id + _DISTRACTOR_ID_OFFSET + obj.obj_id) for obj in shapes]
 
 
 def _distractor_appearance(rng: np.random.Generator, triangles: np.ndarray) -> Appearance:
