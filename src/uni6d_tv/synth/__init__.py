@@ -4,6 +4,8 @@
 coordinates of meshes at given poses. Around it: :mod:`~uni6d_tv.synth.objects` (built-in YCB or procedural objects,
 mesh folders), :mod:`~uni6d_tv.synth.symmetry` (the symmetries a mesh has, as BOP entries),
 :mod:`~uni6d_tv.synth.scene` (random table-top scenes and cameras),
+:mod:`~uni6d_tv.synth.realism` (lights, highlights and camera effects of realistic scenes),
+:mod:`~uni6d_tv.synth.camera` (a real camera's intrinsics and size, read from its files),
 :mod:`~uni6d_tv.synth.shading` (textures, procedural patterns, Lambert shading, backgrounds),
 :mod:`~uni6d_tv.synth.sensor` (the depth sensor model),
 :mod:`~uni6d_tv.synth.compose` (one image with its labels), :mod:`~uni6d_tv.synth.bop_writer`
@@ -23,9 +25,11 @@ from .. import _lazy
 
 if TYPE_CHECKING:
     from .bop_writer import DEFAULT_SPLIT, DEPTH_SCALE
+    from .camera import TargetCamera, read_camera
     from .compose import ImageSynthesizer, SyntheticImage
     from .generate import generate_dataset
     from .objects import SynthObject, default_objects, load_models_dir, procedural_objects, ycb_objects
+    from .realism import Realism
     from .scene import Scene, SceneConfig
     from .sensor import DepthNoise
     from .shading import Appearance
@@ -40,6 +44,9 @@ __all__ = [
     "DepthNoise",
     "Scene",
     "SceneConfig",
+    "Realism",
+    "TargetCamera",
+    "read_camera",
     "ImageSynthesizer",
     "SyntheticImage",
     "generate_dataset",
