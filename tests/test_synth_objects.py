@@ -157,6 +157,31 @@ def test_textured_quad_renders_its_analytic_texture(tmp_path):
     assert clear.sum() > 100 and (expected[clear] == 30).any() and (expected[clear] == 230).any()
 
 
+def test_vertex_coloured_ply_quad_renders_its_interpolated_colours(tmp_path):
+    """A PLY quad with vertex colours affine in position, loaded and ray cast: each pixel's colour
+    is that affine function at the point its ray meets (barycentric interpolation is exact)."""
+    from uni6d_tv.renderer import RaycastRenderer
+
+    half, z = 0.05, 0.3
+    folder = tmp_path / "models"
+    folder.mkdir()
+    vertices = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]])
+    s, t = (vertices[:, 0] + half) / (2 * half), (vertices[:, 1] + half) / (2 * half)
+    colors = np.stack((20 + 200 * s, 20 + 200 * t, 230 - 100 * s - 100 * t, np.full(4, 255)), axis=1).round()
+    quad = trimesh.Trimesh(vertices, [[0, 1, 2], [0, 2, 3]], vertex_colors=colors.astype(np.uint8), process=False)
+    quad.export(folder / "plate.ply")
+    [obj] = load_models_dir(folder)
+    assert obj.appearance.kind == "vertex"
+    K = np.array([[200.0, 0, 39.5], [0, 200.0, 39.5], [0, 0, 1]])
+    render = RaycastRenderer({1: obj.mesh}).render([1], np.eye(3)[None], np.array([[0.0, 0.0, z]]), K, 80, 80)
+    rows, cols = np.nonzero(render.instance == 0)
+    assert len(rows) > 0.9 * (2 * half * K[0, 0] / z) ** 2
+    s, t = ((cols - K[0, 2]) * z / K[0, 0] + half) / (2 * half), ((rows - K[1, 2]) * z / K[1, 1] + half) / (2 * half)
+    rgb = obj.appearance.albedo(render.face_index[rows, cols], render.barycentrics[rows, cols]) * 255
+    expected = np.stack((20 + 200 * s, 20 + 200 * t, 230 - 100 * s - 100 * t), axis=1)
+    np.testing.assert_allclose(rgb, expected, atol=0.6)
+
+
 def test_bop_models_folder(tmp_path):
     folder = tmp_path / "models"
     folder.mkdir()

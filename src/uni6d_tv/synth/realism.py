@@ -7,7 +7,7 @@ several coloured lights, ambient light and Blinn-Phong highlights (:func:`sample
 defocus and motion blur, white balance, brightness, contrast and saturation jitter, shot and
 read noise.
 
-Convention: colours are linear RGB floats in [0, 1]; normals, view and light directions are
+Convention: colours are RGB floats in [0, 1]; normals, view and light directions are
 unit vectors in the camera frame (OpenCV: x right, y down, z forward), a light direction
 pointing from the surface towards the light and a view direction from the surface towards the
 camera.
