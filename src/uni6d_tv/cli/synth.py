@@ -22,7 +22,7 @@ Meshes with their own appearance (textured OBJ/MTL, PLY vertex colours) are rend
 and then, by default (--realism auto), as a real camera sees them: several lights with
 highlights, room-like backgrounds (--background surfaces), distractors, stable resting poses,
 blur, noise and colour jitter, and the depth sensor model fitted to real frames. Painted
-meshes get the plain scenes (one light, Lambert, noise-free camera, the simple depth noise)
+meshes get the plain scenes (one light, Lambert shading, fine grain, the simple depth noise)
 unless --realism on. --camera takes the intrinsics and the image size (unless --size) from a
 BOP scene_camera.json or a YCB-Video -meta.mat.
 Output: <out>/models (BOP, mm) and <out>/<split>/<scene>/{rgb,depth,mask,mask_visib}

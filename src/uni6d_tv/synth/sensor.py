@@ -109,7 +109,7 @@ class DepthNoise:
 
     @classmethod
     def structured_light(cls) -> "DepthNoise":
-        """The model fitted to real YCB-Video frames (an Asus Xtion at 0.5-1.1 m), by
+        """The model fitted to real YCB-Video frames (an Asus Xtion structured-light camera), by
         ``benchmarks/fit_sensor_model.py``."""
         return cls(
             sigma_base=0.00103,
