@@ -18,7 +18,8 @@ measurement: the quantisation step (the smallest step between depth values), the
 misalignment (the whole-pixel shift that best aligns each real depth image with the rendered
 one), the holes (the missing rate far from edges at steep views, and the hole sizes), then
 the edge and grazing dropouts by a small grid search on the rates above. The figures are
-reported on the odd frames. The frames come from two short videos, so this is not a test on
+reported on the odd frames (or, with ``--fit-videos``, fitted on some videos and reported on
+the others). The frames come from two short videos, so this is not a test on
 other scenes: the model keeps few, physical parameters for that reason.
 
     python benchmarks/fit_sensor_model.py [--frames ../shared/data/ycbv/real_video]
@@ -231,11 +232,20 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     parser.add_argument("--png", type=Path, default=REPO_ROOT / "benchmarks" / "results" / "sensor_model.png")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames-per-video", type=int, default=None, help="the first N frames of each video (default all)")
+    parser.add_argument("--fit-videos", nargs="+", metavar="VIDEO",
+                        help="fit on these videos and report on the others (default: fit on the even frames, "
+                        "report on the odd ones)")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu", help=argparse.SUPPRESS)
     args, _ = start_run(parser, argv)
     frames = load_frames(args.frames, args.frames_per_video)
-    fit_frames, report_frames = frames[0::2], frames[1::2]
+    if args.fit_videos:
+        fit_frames = [f for f in frames if f["video"] in args.fit_videos]
+        report_frames = [f for f in frames if f["video"] not in args.fit_videos]
+        if not fit_frames or not report_frames:
+            parser.error(f"--fit-videos {args.fit_videos} must name some but not all of the videos in {args.frames}")
+    else:
+        fit_frames, report_frames = frames[0::2], frames[1::2]
     fitted = fit(fit_frames, args.seed)
     print("fitted on", len(fit_frames), "frames:", fitted.settings())
     print("DepthNoise.structured_light():", DepthNoise.structured_light().settings())
@@ -245,7 +255,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     real = statistics(report_frames, [f["real"] for f in report_frames])
     models = {"DepthNoise()": DepthNoise(), "fitted": fitted}
     synthetic = {name: statistics(report_frames, simulate(report_frames, m, args.seed + 1)) for name, m in models.items()}
-    print(f"\non the {len(report_frames)} other frames:")
+    print(f"\non the {len(report_frames)} other frames (videos {sorted({f['video'] for f in report_frames})}):")
     print(f"{'':16}{'W1 residual':>12}{'W1 centred':>12}{'max diff, by edge px':>22}{'max diff, by cosine':>21}")
     for name, stats in synthetic.items():
         w1, w1_centred, d, c = distances(real, stats, rng)
