@@ -1,5 +1,9 @@
 """Random table-top scenes: objects resting on a ground plane, seen from a hemisphere of cameras.
 
+With a :class:`~uni6d_tv.synth.realism.Realism` in the :class:`SceneConfig`, unannotated
+distractors join the objects and all rest in their stable poses; a target camera's
+intrinsics (``SceneConfig.intrinsics``) replace the default pinhole.
+
 Convention: the world frame has the ground plane ``z = 0`` with ``+z`` up; cameras are OpenCV
 (x right, y down, z forward) and a world-to-camera pose maps ``x_cam = R_wc (x_world - eye)``;
 object poses are object-to-camera, ``x_cam = R x_obj + t``, in metres.
