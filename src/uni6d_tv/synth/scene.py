@@ -1,7 +1,7 @@
 """Random table-top scenes: objects resting on a ground plane, seen from a hemisphere of cameras.
 
 With a :class:`~uni6d_tv.synth.realism.Realism` in the :class:`SceneConfig`, unannotated
-distractors join the objects and all rest in their stable poses; a target camera's
+distractors join the objects and all rest in their stable poses (unless ``stable_poses=False``); a target camera's
 intrinsics (``SceneConfig.intrinsics``) replace the default pinhole.
 
 Convention: the world frame has the ground plane ``z = 0`` with ``+z`` up; cameras are OpenCV
