@@ -110,7 +110,8 @@ def test_no_detections_give_empty_poses_from_every_source(frames):
 
 def test_default_pose_source_is_the_measured_one_where_the_model_can_fit(model):
     assert DEFAULT_POSE_SOURCE == "abc+icp" and model.pose_source == DEFAULT_POSE_SOURCE
-    assert small_model(channels="rgbd+uv").pose_source == "rt"  # no camera points to fit to
+    # the fits read the frame's own camera points, whatever channels the network takes
+    assert small_model(channels="rgbd+uv").pose_source == DEFAULT_POSE_SOURCE
     assert small_model(object_points=None).pose_source == "rt"  # no model points for ICP
     model.pose_source = "abc"
     model.pose_source = None
@@ -120,9 +121,16 @@ def test_default_pose_source_is_the_measured_one_where_the_model_can_fit(model):
 def test_pose_source_is_checked(model):
     with pytest.raises(ValueError, match="pose_source must be one of"):
         model.pose_source = "kabsch"
-    with pytest.raises(ValueError, match="no x and y channels"):
-        small_model(channels="rgbd+uv", pose_source="abc")
     assert small_model(pose_source="abc+icp").pose_source == "abc+icp"
+
+
+def test_pose_sources_fit_without_the_xy_network_channels(frames):
+    """The fits read the frame's camera points, not the network input: a model without the xy
+    channels still fits and refines."""
+    model = small_model(channels="rgbd+uv", pose_source="abc+icp").eval()
+    with torch.no_grad():
+        out = model(frames[:1])[0]
+    assert out["boxes"].shape[0] > 0 and _is_rotation(out["rotations"])
 
 
 def test_rotation_6d_gives_proper_rotations():

@@ -18,8 +18,6 @@ from uni6d_tv.pose import (
     fit_rigid_irls,
     fit_rigid_ransac,
     icp,
-    icp_search,
-    pose_score,
     sample_roi_grid,
 )
 
@@ -239,75 +237,85 @@ def test_cube_rotations_are_the_24_proper_signed_permutations_and_a_group():
     assert {tuple(m.flatten().tolist()) for m in products} == keys
 
 
-def _quarter_turn_scene():
-    """Two cuboids seen in depth, ``[2, N, 3]`` points of each (strided from its mask), normals,
-    true poses, and starts a quarter turn (plus 10 degrees) off."""
-    half = (0.06, 0.04, 0.03)
-    objects = [
-        Primitive("cuboid", half, _perturbation((1, 2, 0.5), 40), torch.tensor([-0.08, 0.0, 0.6]).double(), 1),
-        Primitive("cuboid", half, _perturbation((0, 1, -1), 70), torch.tensor([0.09, 0.02, 0.65]).double(), 2),
-    ]
-    scene = make_scene(96, 128, objects=objects, hole_fraction=0.0)
-    point_map = frame_points(scene.frame.as_subclass(torch.Tensor))
-    points = point_map.flatten(1).T
-    normal_map = depth_normals(point_map).flatten(1).T
-    picks = []
-    for o in objects:
-        index = torch.where((scene.label_map.flatten() == o.label) & (points[:, 2] > 0))[0]
-        picks.append(index[torch.linspace(0, len(index) - 1, 300).round().long()])
-    picks = torch.stack(picks)
-    R_true = torch.stack([o.R for o in objects]).float()
-    t_true = torch.stack([o.t for o in objects]).float()
-    quarter = torch.stack([_perturbation((1, 0, 0), 90), _perturbation((0, 0, 1), -90)]).float()
-    R_start = _perturbation((1, -1, 2), 10).float() @ R_true @ quarter
-    model = _cuboid_surface(half).expand(2, -1, -1)
-    return model, points[picks], normal_map[picks], torch.ones(2, 300), R_true, t_true, R_start, t_true + 0.01
-
-
-def _add_s(model, R, t, R_true, t_true):
-    """ADD-S: mean distance of each truly placed model point to the nearest estimated one."""
-    return torch.cdist(transform_points(R_true, t_true, model), transform_points(R, t, model)).min(dim=-1).values.mean(-1)
-
-
-def test_icp_search_recovers_a_pose_that_icp_from_a_quarter_turn_off_misses():
-    model, observed, normals, weights, R_true, t_true, R_start, t_start = _quarter_turn_scene()
-    plain = icp(model, observed, weights, R_start, t_start, normals=normals, iterations=10, keep=0.9)
-    assert (_add_s(model, plain.rotations, plain.translations, R_true, t_true) > 0.005).all()
-    found, scores = icp_search(model, observed, weights, R_start, t_start, normals=normals, keep=0.9)
-    assert found.valid.all()
-    # the depth alone fixes the cuboid up to its half turns, which ADD-S does not count
-    assert (_add_s(model, found.rotations, found.translations, R_true, t_true) < 0.002).all()
-    torch.testing.assert_close(scores, depth_residual(model, observed, weights, found.rotations, found.translations, keep=0.9))
-    # object coordinates of the observed points break the tie between the look-alike half turns
-    obj = transform_points(R_true.transpose(1, 2), -(R_true.transpose(1, 2) @ t_true[..., None])[..., 0], observed)
-    told, _ = icp_search(
-        model, observed, weights, R_start, t_start, normals=normals, keep=0.9, obj_points=obj, correspondence_weight=0.05
-    )
-    assert rotation_error(told.rotations, R_true).max() < 1.0
-    assert (told.translations - t_true).norm(dim=-1).max() < 0.002
-
-
-def test_icp_search_batched_and_per_detection_agree():
-    model, observed, normals, weights, _, _, R_start, t_start = _quarter_turn_scene()
-    batched, scores = icp_search(model, observed, weights, R_start, t_start, normals=normals)
-    for one in ([0], [1]):
-        single, score = icp_search(model[one], observed[one], weights[one], R_start[one], t_start[one], normals=normals[one])
-        torch.testing.assert_close(single.rotations, batched.rotations[one], atol=1e-5, rtol=0)
-        torch.testing.assert_close(single.translations, batched.translations[one], atol=1e-6, rtol=0)
-        torch.testing.assert_close(score, scores[one])
-
-
-def test_pose_score_adds_the_correspondence_residual_and_refuses_a_weight_without_coordinates():
+def test_correspondence_residual_is_the_mean_distance_of_the_posed_correspondences():
     obj, cam, R, t, _ = correspondences(count=2, points=50)
     obj, cam, R, t = obj.float(), cam.float(), R.float(), t.float()
     weights = torch.ones(2, 50)
     torch.testing.assert_close(correspondence_residual(obj, cam, weights, R, t), torch.zeros(2), atol=1e-6, rtol=0)
     shifted = t + torch.tensor([0.01, 0.0, 0.0])
     torch.testing.assert_close(correspondence_residual(obj, cam, weights, R, shifted), torch.full((2,), 0.01))
-    depth = depth_residual(obj, cam, weights, R, shifted)
-    score = pose_score(obj, cam, weights, R, shifted, obj_points=obj, correspondence_weight=0.5)
-    torch.testing.assert_close(score, depth + 0.005)
-    with pytest.raises(ValueError, match="obj_points"):
-        pose_score(obj, cam, weights, R, t, correspondence_weight=0.5)
-    with pytest.raises(ValueError, match="turns"):
-        icp_search(obj, cam, weights, R, t, turns=torch.eye(3))
+
+
+# --- hostile inputs: checked at entry, every rotation proper, a failed row never the batch ----
+
+
+def test_negative_or_nan_weights_are_refused():
+    obj, cam, R, t, _ = correspondences(count=2, points=20)
+    for bad in (-1.0, float("nan"), float("inf")):
+        weights = torch.ones(2, 20, dtype=torch.float64)
+        weights[1, 3] = bad
+        for call in (
+            lambda: fit_rigid(obj, cam, weights),
+            lambda: fit_rigid_irls(obj, cam, weights),
+            lambda: icp(obj, cam, weights, R, t),
+            lambda: depth_residual(obj, cam, weights, R, t),
+            lambda: correspondence_residual(obj, cam, weights, R, t),
+        ):
+            with pytest.raises(ValueError, match="weights must be finite and non-negative"):
+                call()
+
+
+def test_tiny_weights_give_the_same_fit_as_unit_weights():
+    obj, cam, R, t, _ = correspondences(count=3, points=30)
+    for fit in (fit_rigid, fit_rigid_irls):
+        unit = fit(obj, cam, torch.ones(3, 30, dtype=torch.float64))
+        tiny = fit(obj, cam, torch.full((3, 30), 1e-14, dtype=torch.float64))
+        assert tiny.valid.all()
+        torch.testing.assert_close(tiny.rotations, unit.rotations)
+        torch.testing.assert_close(tiny.translations, unit.translations)
+        torch.testing.assert_close(tiny.rotations, R)
+
+
+def test_one_nan_row_fails_alone():
+    obj, cam, R, t, _ = correspondences(count=3, points=30)
+    cam = cam.clone()
+    cam[1] = float("nan")
+    weights = torch.ones(3, 30, dtype=torch.float64)
+    for fit in (fit_rigid(obj, cam, weights), fit_rigid_irls(obj, cam, weights), fit_rigid_ransac(obj, cam, weights)):
+        assert fit.valid.tolist() == [True, False, True]
+        torch.testing.assert_close(fit.rotations[[0, 2]], R[[0, 2]])
+        assert torch.isfinite(fit.rotations).all() and torch.isfinite(fit.translations).all()
+    refined = icp(obj, cam, weights, R, t)
+    assert refined.valid.tolist() == [True, False, True]
+    torch.testing.assert_close(refined.rotations[1], R[1])
+
+
+def test_icp_refuses_starting_rotations_that_are_not_rotations():
+    obj, cam, R, t, _ = correspondences(count=2, points=20)
+    normals = torch.nn.functional.normalize(torch.randn(2, 20, 3, dtype=torch.float64), dim=-1)
+    for bad in (R * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64), 2 * R, torch.zeros_like(R), R * float("nan")):
+        with pytest.raises(ValueError, match="rotation|NaN"):
+            icp(obj, cam, torch.ones(2, 20, dtype=torch.float64), bad, t, normals=normals)
+
+
+def test_icp_with_normals_fails_a_row_whose_step_is_singular_not_the_batch():
+    obj, cam, R, t, _ = correspondences(count=2, points=20)
+    normals = torch.nn.functional.normalize(torch.randn(2, 20, 3, dtype=torch.float64), dim=-1)
+    normals[1] = float("nan")  # row 1 has no usable normal: its points drop out
+    fit = icp(obj, cam, torch.ones(2, 20, dtype=torch.float64), R, t + 0.001, normals=normals)
+    assert fit.valid.tolist() == [True, False]
+    assert torch.isfinite(fit.rotations).all()
+    torch.testing.assert_close(torch.linalg.det(fit.rotations), torch.ones(2, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("keep", [0.0, -0.5, 1.5, float("nan")])
+def test_keep_outside_0_1_is_refused(keep):
+    obj, cam, R, t, _ = correspondences(count=1, points=10)
+    weights = torch.ones(1, 10, dtype=torch.float64)
+    for call in (
+        lambda: depth_residual(obj, cam, weights, R, t, keep=keep),
+        lambda: correspondence_residual(obj, cam, weights, R, t, keep=keep),
+        lambda: icp(obj, cam, weights, R, t, keep=keep),
+    ):
+        with pytest.raises(ValueError, match="keep"):
+            call()

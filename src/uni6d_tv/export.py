@@ -78,7 +78,7 @@ def _rt_head_poses(model: nn.Module) -> Iterator[None]:
     quantiles) and shapes that tracing freezes, so the exported graph is the paper's path.
     """
     heads = model.roi_heads
-    saved = heads._pose_source  # None (the default) is restored as None
+    saved = heads.requested_pose_source  # None (the default) is restored as None
     heads.pose_source = "rt"
     try:
         yield

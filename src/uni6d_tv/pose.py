@@ -1,15 +1,22 @@
-"""Pose from 3D-3D correspondences and depth: rigid fits, a robust fit and ICP, all batched.
+"""Pose from 3D-3D correspondences and depth: rigid fits, a robust fit, ICP and the refinement
+on a frame's depth, all batched.
 
 Every function is pure torch, batched over detections (the leading ``K``), and runs on the
-device of its input (CPU or CUDA, no compiled extension). Fixed iteration and hypothesis
-counts keep the work per detection the same, so a batch never waits on its slowest member.
+device of its input (CPU or CUDA, no compiled extension).
 
 Uni6D's abc head predicts object coordinates on each detection's ``M x M`` RoI grid; the
 frame's camera points sampled on the same grid (:func:`sample_roi_grid`) are their
 correspondences. :func:`fit_rigid` (weighted Kabsch), :func:`fit_rigid_irls` and
-:func:`fit_rigid_ransac` turn them into poses; :func:`icp` refines any pose against the
-observed points, :func:`icp_search` from many starting rotations; :func:`pose_score`
-(:func:`depth_residual`, and :func:`correspondence_residual`) scores how well a pose explains them.
+:func:`fit_rigid_ransac` turn them into poses. :func:`refine_on_depth` refines poses against
+the frame's depth inside each detection's mask at full resolution (:func:`sample_box_points`,
+:func:`visible_model_points`), from one start or many; :func:`icp` refines against observed
+points given directly; :func:`depth_residual` and :func:`correspondence_residual` score how
+well a pose explains them.
+
+Every function checks its inputs at entry: weights must be finite and non-negative, starting
+rotations proper; a point that is NaN or inf counts as weight 0, so that it costs its own
+row's fit at most, and a row whose fit fails is marked invalid, never the batch. Every
+returned rotation is proper.
 
 Convention: metres; OpenCV camera frame; a pose maps object to camera,
 ``x_cam = R x_obj + t``; pixel ``(u, v) = (column, row)`` with pixel centres at integers
@@ -20,6 +27,7 @@ depth, background): weights are never negative.
 from __future__ import annotations
 
 import itertools
+import math
 from typing import NamedTuple, Optional, Tuple
 
 import torch
@@ -28,27 +36,24 @@ from torch import Tensor
 from .geometry import transform_points
 
 __all__ = [
-    "POSE_SOURCES",
     "RigidFit",
     "fit_rigid",
     "fit_rigid_irls",
     "fit_rigid_ransac",
     "sample_roi_grid",
+    "roi_grid_pixels",
     "nearest_model_points",
     "icp",
-    "icp_search",
     "cube_rotations",
     "depth_residual",
     "correspondence_residual",
-    "pose_score",
+    "ObservedPoints",
+    "Correspondences",
+    "sample_box_points",
+    "distinct_pixel_count",
+    "visible_model_points",
+    "refine_on_depth",
 ]
-
-#: Where Uni6D's inference pose comes from: the RT head ("rt", the paper's, no
-#: post-processing), a rigid fit to the abc head's object coordinates ("abc"), either refined
-#: by ICP against the depth ("rt+icp", "abc+icp"), or per detection the best-scoring
-#: (:func:`pose_score`) of those and of an :func:`icp_search` from the abc pose ("auto").
-#: See :class:`~uni6d_tv.models.Uni6D`.
-POSE_SOURCES = ("rt", "abc", "rt+icp", "abc+icp", "auto")
 
 # fits in float64: a 3x3 SVD is cheap, and float32 covariances of points a few centimetres
 # apart lose the rotation's last digits
@@ -71,7 +76,26 @@ class RigidFit(NamedTuple):
     valid: Tensor
 
 
-def _check_correspondences(obj_points: Tensor, cam_points: Tensor, weights: Tensor) -> None:
+def _check_weights(weights: Tensor) -> None:
+    if not weights.is_floating_point() and weights.dtype != torch.bool:
+        raise TypeError(f"weights must be a float tensor, got {weights.dtype}")
+    if weights.numel() and not (torch.isfinite(weights).all() and (weights >= 0).all()):
+        raise ValueError("weights must be finite and non-negative (0 excludes a point); got NaN, inf or negative values")
+
+
+def _finite_rows(weights: Tensor, *points: Tensor) -> Tuple[Tensor, ...]:
+    """Points that are NaN or inf get weight 0 (and the value 0), so that they cost their own
+    row its fit at worst, never the batch's."""
+    finite = torch.ones_like(weights, dtype=torch.bool)
+    for p in points:
+        finite &= torch.isfinite(p).all(dim=-1)
+    if bool(finite.all()):
+        return (weights, *points)
+    return (weights * finite, *(torch.where(finite[..., None], p, torch.zeros_like(p)) for p in points))
+
+
+def _check_correspondences(obj_points: Tensor, cam_points: Tensor, weights: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    """Shapes and weights checked; returns the correspondences with non-finite points weighted 0."""
     if obj_points.ndim != 3 or obj_points.shape[-1] != 3:
         raise ValueError(f"obj_points must be [K, N, 3] object-frame points, got shape {tuple(obj_points.shape)}")
     if cam_points.shape != obj_points.shape:
@@ -80,6 +104,9 @@ def _check_correspondences(obj_points: Tensor, cam_points: Tensor, weights: Tens
         )
     if weights.shape != obj_points.shape[:2]:
         raise ValueError(f"weights must be [K, N] = {tuple(obj_points.shape[:2])}, got {tuple(weights.shape)}")
+    _check_weights(weights)
+    weights, obj_points, cam_points = _finite_rows(weights.to(obj_points.dtype), obj_points, cam_points)
+    return obj_points, cam_points, weights
 
 
 def _check_min_points(min_points: int) -> None:
@@ -89,8 +116,9 @@ def _check_min_points(min_points: int) -> None:
 
 def _kabsch(obj_points: Tensor, cam_points: Tensor, weights: Tensor) -> Tensor:
     """``R``, ``t`` as one ``[..., 3, 4]`` tensor minimising ``sum w ||R o + t - c||^2``; any batch dims."""
-    total = weights.sum(dim=-1, keepdim=True).clamp_min(1e-12)
-    w = (weights / total)[..., None]
+    # normalised by the true total: the fit does not depend on the weights' scale, however small
+    total = weights.sum(dim=-1, keepdim=True)
+    w = (weights / torch.where(total > 0, total, torch.ones_like(total)))[..., None]
     obj_mean = (w * obj_points).sum(dim=-2)
     cam_mean = (w * cam_points).sum(dim=-2)
     # cov = sum_n w_n (c_n - c_mean) (o_n - o_mean)^T
@@ -131,7 +159,7 @@ def fit_rigid(obj_points: Tensor, cam_points: Tensor, weights: Tensor, *, min_po
         RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` (the dtype of
         ``obj_points``) and ``valid [K]``.
     """
-    _check_correspondences(obj_points, cam_points, weights)
+    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
     _check_min_points(min_points)
     valid = (weights > 0).sum(dim=-1) >= min_points
     pose = _kabsch(obj_points.to(_FIT_DTYPE), cam_points.to(_FIT_DTYPE), weights.to(_FIT_DTYPE))
@@ -172,7 +200,7 @@ def fit_rigid_irls(
     Returns:
         RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` and ``valid [K]``.
     """
-    _check_correspondences(obj_points, cam_points, weights)
+    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
     _check_min_points(min_points)
     if iterations < 0 or not scale > 0:
         raise ValueError(f"iterations must be >= 0 and scale > 0 metres, got {iterations} and {scale}")
@@ -219,7 +247,7 @@ def fit_rigid_ransac(
     Returns:
         RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` and ``valid [K]``.
     """
-    _check_correspondences(obj_points, cam_points, weights)
+    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
     _check_min_points(min_points)
     if hypotheses < 1 or not inlier_threshold > 0:
         raise ValueError(f"hypotheses must be >= 1 and inlier_threshold > 0 metres, got {hypotheses} and {inlier_threshold}")
@@ -270,18 +298,33 @@ def sample_roi_grid(images: Tensor, image_index: Tensor, boxes: Tensor, M: int) 
         raise ValueError(
             f"boxes must be [K, 4] with image_index [K], got {tuple(boxes.shape)} and {tuple(image_index.shape)}"
         )
-    height, width = images.shape[-2:]
+    pixel = roi_grid_pixels(boxes, M, images.shape[-2:])
+    sampled = images.flatten(2)[image_index[:, None], :, pixel]  # [K, M*M, C]
+    return sampled.permute(0, 2, 1).reshape(boxes.shape[0], images.shape[1], M, M)
+
+
+def roi_grid_pixels(boxes: Tensor, M: int, image_size: Tuple[int, int]) -> Tensor:
+    """``[K, M*M]`` int64 flat pixel index ``v * W + u`` of each cell of :func:`sample_roi_grid`.
+
+    Args:
+        boxes (Tensor): ``[K, 4]`` ``(x1, y1, x2, y2)``.
+        M (int): grid side.
+        image_size (tuple[int, int]): the image's ``(H, W)``.
+
+    Returns:
+        Tensor: ``[K, M*M]``, rows of cells first.
+    """
+    height, width = image_size
     steps = (torch.arange(M, dtype=boxes.dtype, device=boxes.device) + 0.5) / M
     x1, y1, x2, y2 = boxes.unbind(-1)
     u = (x1[:, None] + steps * (x2 - x1)[:, None]).round().long().clamp(0, width - 1)  # [K, M]
     v = (y1[:, None] + steps * (y2 - y1)[:, None]).round().long().clamp(0, height - 1)
-    flat = images.flatten(2)  # [B, C, H*W]
-    pixel = (v[:, :, None] * width + u[:, None, :]).flatten(1)  # [K, M*M]
-    sampled = flat[image_index[:, None], :, pixel]  # [K, M*M, C]
-    return sampled.permute(0, 2, 1).reshape(boxes.shape[0], images.shape[1], M, M)
+    return (v[:, :, None] * width + u[:, None, :]).flatten(1)
 
 
-def nearest_model_points(model_points: Tensor, rotations: Tensor, translations: Tensor, observed: Tensor):
+def nearest_model_points(
+    model_points: Tensor, rotations: Tensor, translations: Tensor, observed: Tensor, *, visible: Optional[Tensor] = None
+):
     """For each observed point, the nearest model point under a pose, and its distance.
 
     Args:
@@ -289,36 +332,59 @@ def nearest_model_points(model_points: Tensor, rotations: Tensor, translations: 
         rotations (Tensor): ``[K, 3, 3]``.
         translations (Tensor): ``[K, 3]`` metres.
         observed (Tensor): ``[K, N, 3]`` camera-frame points.
+        visible (Tensor, optional): ``[K, P]`` bool, the model points that may be matched
+            (e.g. :func:`visible_model_points`); default all.
 
     Returns:
         tuple[Tensor, Tensor]: ``[K, N, 3]`` the nearest model points (object frame) and
         ``[K, N]`` their distances (metres).
     """
-    # about the pose's origin, so the squares below stay object-sized, not a metre's
+    # about the pose's origin, so the squares below stay object-sized, not a metre's; the search
+    # runs in float32 (object-sized squares keep sub-micrometre resolution there), the distances
+    # of the chosen pairs are then taken in the inputs' dtype
     placed = transform_points(rotations, torch.zeros_like(translations), model_points)
-    observed = observed - translations[:, None]
-    # ||o - p||^2 = ||o||^2 - 2 o.p + ||p||^2: the nearest p needs only the last two terms, in
-    # one batched matmul, and the square root is taken of the minimum alone
-    partial = torch.baddbmm(placed.square().sum(dim=-1)[:, None, :], observed, placed.transpose(1, 2), alpha=-2)
-    nearest, index = partial.min(dim=-1)
-    distance = (nearest + observed.square().sum(dim=-1)).clamp_min(0).sqrt()
-    return model_points.gather(1, index[..., None].expand(-1, -1, 3)), distance
+    centred = observed - translations[:, None]
+    search = placed.float()
+    # ||o - p||^2 = ||o||^2 - 2 o.p + ||p||^2: the nearest p needs only the last two, in one
+    # batched matmul
+    squares = search.square().sum(dim=-1)
+    if visible is not None:
+        squares = torch.where(visible, squares, torch.full_like(squares, float("inf")))
+    partial = torch.bmm(centred.float(), search.transpose(1, 2)).mul_(-2).add_(squares[:, None, :])
+    index = partial.argmin(dim=-1)
+    gather = index[..., None].expand(-1, -1, 3)
+    distance = (placed.gather(1, gather) - centred).norm(dim=-1)
+    return model_points.gather(1, gather), distance
 
 
-def _check_icp_inputs(model_points: Tensor, observed: Tensor, weights: Tensor, R: Tensor, t: Tensor) -> None:
+def _check_icp_inputs(
+    model_points: Tensor, observed: Tensor, weights: Tensor, R: Tensor, t: Tensor
+) -> Tuple[Tensor, Tensor]:
+    """Shapes, weights and the pose checked; returns the observed points and weights with
+    non-finite points weighted 0."""
     num = observed.shape[0]
-    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3:
-        raise ValueError(f"model_points must be [K={num}, P, 3], got {tuple(model_points.shape)}")
+    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3 or model_points.shape[1] == 0:
+        raise ValueError(f"model_points must be [K={num}, P, 3] with P >= 1, got {tuple(model_points.shape)}")
     if observed.ndim != 3 or observed.shape[-1] != 3 or weights.shape != observed.shape[:2]:
         raise ValueError(
             f"observed must be [K, N, 3] with weights [K, N], got {tuple(observed.shape)} and {tuple(weights.shape)}"
         )
-    _check_pose(R, t, num)
+    if not torch.isfinite(model_points).all():
+        raise ValueError("model_points holds NaN or inf")
+    _check_weights(weights)
+    _check_start_pose(R, t, num, "the pose")
+    weights, observed = _finite_rows(weights.to(observed.dtype), observed)
+    return observed, weights
 
 
 def _check_pose(R: Tensor, t: Tensor, num: int) -> None:
     if R.shape != (num, 3, 3) or t.shape != (num, 3):
         raise ValueError(f"the pose must be R [K={num}, 3, 3] and t [K, 3], got {tuple(R.shape)} and {tuple(t.shape)}")
+
+
+def _check_keep(keep: float) -> None:
+    if not (isinstance(keep, (int, float)) and 0 < keep <= 1):
+        raise ValueError(f"keep must be a fraction in (0, 1], got {keep!r}")
 
 
 def _trimmed(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
@@ -332,16 +398,39 @@ def _trimmed(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
 
 
 def _point_to_plane_step(
-    matched: Tensor, observed: Tensor, normals: Tensor, weights: Tensor, R: Tensor, t: Tensor
+    matched: Tensor, observed: Tensor, normals: Tensor, weights: Tensor, R: Tensor, t: Tensor, point_weight: float = 0.0
 ) -> Tuple[Tensor, Tensor]:
-    """One Gauss-Newton step of ``sum w ((R m + t - o) . n)^2``, linearised about the observed centroid."""
+    """One Gauss-Newton step of ``sum w [((R m + t - o) . n)^2 + point_weight ||R m + t - o||^2]``,
+    linearised about the observed centroid."""
     dtype = R.dtype
     placed, o, n, w = (x.to(_FIT_DTYPE) for x in (transform_points(R, t, matched), observed, normals, weights))
-    centre = (w[..., None] * o).sum(dim=1) / w.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    # normalised per row, so the damping below is relative whatever the weights' scale
+    total = w.sum(dim=1, keepdim=True)
+    w = w / torch.where(total > 0, total, torch.ones_like(total))
+    centre = (w[..., None] * o).sum(dim=1)
     residual = ((placed - o) * n).sum(dim=-1)  # [K, N]
-    jacobian = torch.cat((torch.linalg.cross(placed - centre[:, None], n, dim=-1), n), dim=-1)  # [K, N, 6]
+    arm = placed - centre[:, None]
+    jacobian = torch.cat((torch.linalg.cross(arm, n, dim=-1), n), dim=-1)  # [K, N, 6]
     A = (jacobian * w[..., None]).transpose(1, 2) @ jacobian
     b = -((jacobian * (w * residual)[..., None]).sum(dim=1))
+    if point_weight > 0:
+        # the point-to-point term, sum_n w ||omega x arm + shift + r||^2: the normal equations of
+        # [-[arm]x, I], summed over the points in closed form
+        lam = point_weight * w
+        total, first = lam.sum(dim=1), (lam[..., None] * arm).sum(dim=1)
+        second = (lam[..., None, None] * (arm[..., :, None] * arm[..., None, :])).sum(dim=1)
+        eye = torch.eye(3, dtype=A.dtype, device=A.device)
+        rotation_block = second.diagonal(dim1=1, dim2=2).sum(-1)[:, None, None] * eye - second
+        zero = torch.zeros_like(first[:, 0])
+        cross_block = torch.stack(
+            (zero, -first[:, 2], first[:, 1], first[:, 2], zero, -first[:, 0], -first[:, 1], first[:, 0], zero), dim=-1
+        ).view(-1, 3, 3)  # sum lam [arm]x
+        A = A + torch.cat(
+            (torch.cat((rotation_block, cross_block), dim=2), torch.cat((cross_block.transpose(1, 2), total[:, None, None] * eye), dim=2)),
+            dim=1,
+        )
+        difference = placed - o
+        b = b - torch.cat(((lam[..., None] * torch.linalg.cross(arm, difference, dim=-1)).sum(1), (lam[..., None] * difference).sum(1)), dim=1)
     # a little damping keeps the directions a surface does not constrain (a plane's slide) still
     damping = 1e-6 * A.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-12)
     x = torch.linalg.solve(A + damping[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device), b)
@@ -397,13 +486,14 @@ def icp(
         RigidFit: refined ``rotations [K, 3, 3]``, ``translations [K, 3]``, and ``valid [K]``
         (False rows hold the starting pose).
     """
-    _check_icp_inputs(model_points, observed, weights, rotations, translations)
+    observed, weights = _check_icp_inputs(model_points, observed, weights, rotations, translations)
     _check_min_points(min_points)
     if iterations < 0 or not 0 < keep <= 1:
         raise ValueError(f"iterations must be >= 0 and keep in (0, 1], got {iterations} and {keep}")
     if normals is not None:
         if normals.shape != observed.shape:
             raise ValueError(f"normals must be [K, N, 3] like observed {tuple(observed.shape)}, got {tuple(normals.shape)}")
+        weights, normals = _finite_rows(weights, normals)
         weights = weights * (normals.abs().sum(dim=-1) > 0)
     R, t = rotations, translations
     valid = (weights > 0).sum(dim=-1) >= min_points
@@ -412,6 +502,8 @@ def icp(
         kept = _trimmed(distance, weights, keep)
         if normals is not None:
             R_step, t_step = _point_to_plane_step(matched, observed, normals, kept, R, t)
+            # a singular step (points that constrain nothing) fails its row, not the batch
+            valid = valid & torch.isfinite(R_step).all(dim=(1, 2)) & torch.isfinite(t_step).all(dim=1)
             R, t = torch.where(valid[:, None, None], R_step, R), torch.where(valid[:, None], t_step, t)
             continue
         step = fit_rigid(matched, observed, kept, min_points=min_points)
@@ -431,12 +523,23 @@ def _trimmed_mean(distance: Tensor, weights: Tensor, keep: float) -> Tensor:
 
 
 def depth_residual(
-    model_points: Tensor, observed: Tensor, weights: Tensor, rotations: Tensor, translations: Tensor, *, keep: float = 0.8
+    model_points: Tensor,
+    observed: Tensor,
+    weights: Tensor,
+    rotations: Tensor,
+    translations: Tensor,
+    *,
+    keep: float = 0.8,
+    visible: bool = False,
 ) -> Tensor:
     """How far a pose leaves the observed points from the model: lower agrees better.
 
     The weighted mean distance from each observed point to the nearest model point under
     the pose, over the ``keep`` fraction of nearest pairs (the error :func:`icp` minimises).
+    With ``visible``, only the model points the camera sees under the pose count
+    (:func:`visible_model_points`), and the mean distance from each of them to the nearest
+    observed point is added: a pose that slides the model along a surface, which the first
+    term cannot see, leaves part of the visible model where nothing was observed.
 
     Args:
         model_points (Tensor): ``[K, P, 3]`` object model points.
@@ -445,13 +548,24 @@ def depth_residual(
         rotations (Tensor): ``[K, 3, 3]``.
         translations (Tensor): ``[K, 3]`` metres.
         keep (float): fraction of the weighted pairs that count, in ``(0, 1]``.
+        visible (bool): match only the model points the camera sees under the pose.
 
     Returns:
         Tensor: ``[K]`` metres; ``inf`` where no observed point has weight.
     """
-    _check_icp_inputs(model_points, observed, weights, rotations, translations)
-    _, distance = nearest_model_points(model_points, rotations, translations, observed)
-    return _trimmed_mean(distance, weights, keep)
+    observed, weights = _check_icp_inputs(model_points, observed, weights, rotations, translations)
+    _check_keep(keep)
+    if not visible:
+        _, distance = nearest_model_points(model_points, rotations, translations, observed)
+        return _trimmed_mean(distance, weights, keep)
+    seen = visible_model_points(model_points, rotations, translations)
+    _, distance = nearest_model_points(model_points, rotations, translations, observed, visible=seen)
+    # the other way: each visible model point to its nearest weighted observed point
+    placed = transform_points(rotations, translations, model_points)
+    gaps = torch.cdist(placed, observed)
+    gaps = torch.where(weights[:, None, :] > 0, gaps, torch.full_like(gaps, float("inf"))).amin(dim=-1)
+    coverage = _trimmed_mean(torch.nan_to_num(gaps, posinf=0.0), seen.to(weights.dtype) * torch.isfinite(gaps), keep)
+    return _trimmed_mean(distance, weights, keep) + coverage
 
 
 def correspondence_residual(
@@ -474,54 +588,11 @@ def correspondence_residual(
     Returns:
         Tensor: ``[K]`` metres; ``inf`` where no pair has weight.
     """
-    _check_correspondences(obj_points, cam_points, weights)
-    _check_pose(rotations, translations, obj_points.shape[0])
+    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
+    _check_start_pose(rotations, translations, obj_points.shape[0], "the pose")
+    _check_keep(keep)
     pose = torch.cat((rotations, translations[..., None]), dim=-1)
     return _trimmed_mean(_residuals(pose, obj_points, cam_points), weights, keep)
-
-
-def pose_score(
-    model_points: Tensor,
-    observed: Tensor,
-    weights: Tensor,
-    rotations: Tensor,
-    translations: Tensor,
-    *,
-    obj_points: Optional[Tensor] = None,
-    correspondence_weight: float = 0.0,
-    keep: float = 0.8,
-) -> Tensor:
-    """How well a pose explains a detection, lower better: :func:`depth_residual` plus
-    ``correspondence_weight`` times :func:`correspondence_residual` with ``obj_points``.
-
-    The depth alone cannot tell a shape's look-alike rotations apart; a small weight on the
-    correspondences breaks those ties and little else.
-
-    Args:
-        model_points (Tensor): ``[K, P, 3]`` object model points.
-        observed (Tensor): ``[K, N, 3]`` camera-frame points.
-        weights (Tensor): ``[K, N]`` non-negative weights of the observed points.
-        rotations (Tensor): ``[K, 3, 3]``.
-        translations (Tensor): ``[K, 3]`` metres.
-        obj_points (Tensor, optional): ``[K, N, 3]`` predicted object coordinates of the
-            observed points; needed when ``correspondence_weight > 0``.
-        correspondence_weight (float): weight of the correspondence residual, ``>= 0``.
-        keep (float): fraction of the weighted pairs that count, in ``(0, 1]``.
-
-    Returns:
-        Tensor: ``[K]`` metres; ``inf`` where no observed point has weight.
-    """
-    if correspondence_weight < 0 or (correspondence_weight > 0 and obj_points is None):
-        raise ValueError(
-            f"correspondence_weight must be >= 0, and > 0 only with obj_points, got {correspondence_weight} "
-            f"with obj_points {'given' if obj_points is not None else 'None'}"
-        )
-    score = depth_residual(model_points, observed, weights, rotations, translations, keep=keep)
-    if correspondence_weight > 0:
-        score = score + correspondence_weight * correspondence_residual(
-            obj_points, observed, weights, rotations, translations, keep=keep
-        )
-    return score
 
 
 def cube_rotations(*, dtype: torch.dtype = torch.float32, device: Optional[torch.device] = None) -> Tensor:
@@ -541,96 +612,494 @@ def cube_rotations(*, dtype: torch.dtype = torch.float32, device: Optional[torch
     return torch.stack(rotations).to(dtype=dtype, device=device)
 
 
-def icp_search(
+# --- refinement on the full-resolution depth ----------------------------------------------------
+
+
+class ObservedPoints(NamedTuple):
+    """Depth points sampled inside each detection's box (:func:`sample_box_points`).
+
+    Attributes:
+        points (Tensor): ``[K, N, 3]`` camera-frame points (metres).
+        normals (Tensor): ``[K, N, 3]`` their unit normals, facing the camera; zero where unknown.
+        weights (Tensor): ``[K, N]`` mask probability where it reaches the mask threshold, times
+            valid depth, times "not on a depth edge"; 0 excludes a point.
+        pixels (Tensor): ``[K, N]`` int64 flat index ``v * W + u`` of each point's pixel in its
+            image, ``-1`` for lattice slots the box is too small to fill.
+    """
+
+    points: Tensor
+    normals: Tensor
+    weights: Tensor
+    pixels: Tensor
+
+
+def _check_box_inputs(camera_points: Tensor, mask_probs: Tensor, boxes: Tensor, image_index: Tensor) -> None:
+    if camera_points.ndim != 4 or camera_points.shape[1] != 3:
+        raise ValueError(f"camera_points must be [B, 3, H, W] camera points (x, y, d) in metres, got {tuple(camera_points.shape)}")
+    num = boxes.shape[0] if boxes.ndim == 2 else -1
+    if boxes.ndim != 2 or boxes.shape[-1] != 4:
+        raise ValueError(f"boxes must be [K, 4] (x1, y1, x2, y2) in the camera points' pixels, got {tuple(boxes.shape)}")
+    if mask_probs.ndim != 3 or mask_probs.shape[0] != num or mask_probs.shape[1] != mask_probs.shape[2]:
+        raise ValueError(f"mask_probs must be [K={num}, M, M] box-local mask probabilities, got {tuple(mask_probs.shape)}")
+    if image_index.shape != (num,) or image_index.dtype not in (torch.int32, torch.int64):
+        raise ValueError(f"image_index must be [K={num}] integer image indices, got {image_index.dtype} {tuple(image_index.shape)}")
+    if num and (int(image_index.min()) < 0 or int(image_index.max()) >= camera_points.shape[0]):
+        raise ValueError(f"image_index must lie in 0..{camera_points.shape[0] - 1} (B images), got {image_index.tolist()}")
+    for name, value in (("camera_points", camera_points), ("mask_probs", mask_probs), ("boxes", boxes)):
+        if not torch.isfinite(value).all():
+            raise ValueError(f"{name} holds NaN or inf; missing depth must be 0, not NaN")
+    if (camera_points[:, 2] < 0).any():
+        raise ValueError("camera_points holds negative depth; missing depth must be 0")
+    if ((mask_probs < 0) | (mask_probs > 1)).any():
+        raise ValueError("mask_probs must be probabilities in [0, 1]")
+
+
+def _lattice(boxes: Tensor, num_points: int) -> Tuple[Tensor, Tensor, Tensor]:
+    """``[K, N]`` continuous ``(u, v)`` of an even lattice of at most ``num_points`` cells per box
+    (never more cells along a side than the box has pixels), and which slots are used."""
+    width = (boxes[:, 2] - boxes[:, 0]).clamp_min(1e-6)
+    height = (boxes[:, 3] - boxes[:, 1]).clamp_min(1e-6)
+    cols = (num_points * width / height).sqrt().round().clamp(1, num_points)
+    cols = torch.minimum(cols, width.ceil()).clamp_min(1)
+    rows = torch.minimum((num_points / cols).floor(), height.ceil()).clamp_min(1)
+    slot = torch.arange(num_points, dtype=boxes.dtype, device=boxes.device)
+    row, col = (slot[None] / cols[:, None]).floor(), slot[None] % cols[:, None]
+    used = row < rows[:, None]
+    u = boxes[:, :1] + (col + 0.5) * (width / cols)[:, None]
+    v = boxes[:, 1:2] + (row + 0.5) * (height / rows)[:, None]
+    return u, v, used
+
+
+def sample_box_points(
+    camera_points: Tensor,
+    mask_probs: Tensor,
+    boxes: Tensor,
+    image_index: Tensor,
+    *,
+    num_points: int = 1024,
+    mask_threshold: float = 0.5,
+    normal_step: int = 2,
+    max_slope: float = 75.0,
+) -> ObservedPoints:
+    """Observed points of each detection: an even lattice of its box at full resolution.
+
+    Each lattice cell takes the pixel it falls in. A point's weight is the detection's mask
+    probability there, interpolated as torchvision pastes masks (bilinear over the box, zero
+    beyond it), where that reaches ``mask_threshold``, times valid depth. Its normal is the
+    cross product of the points ``normal_step`` pixels to either side along the row and the
+    column, turned to face the camera. A point whose surface is steeper than ``max_slope``
+    degrees to the viewing ray by those neighbours is dropped: that is a depth edge, where
+    sensors mix foreground and background depth into points on neither.
+
+    Convention: pixel ``(u, v) = (column, row)``; boxes are torchvision's ``(x1, y1, x2, y2)``,
+    in which pixel ``u`` covers ``[u, u + 1)``.
+
+    Args:
+        camera_points (Tensor): ``[B, 3, H, W]`` camera points ``(x, y, d)`` of the frames at
+            their full resolution (metres; 0 where depth is missing).
+        mask_probs (Tensor): ``[K, M, M]`` box-local mask probabilities (Mask R-CNN's mask
+            head's grid).
+        boxes (Tensor): ``[K, 4]`` the detections' boxes in the camera points' pixels.
+        image_index (Tensor): ``[K]`` int64, the image of each detection.
+        num_points (int): lattice cells per box, at most.
+        mask_threshold (float): mask probability below which a point does not count.
+        normal_step (int): pixels between a point and the neighbours of its normal.
+        max_slope (float): degrees; steeper surfaces count as depth edges.
+
+    Returns:
+        ObservedPoints: ``points``, ``normals``, ``weights`` ``[K, N]`` and ``pixels``, with
+        ``N = num_points``.
+    """
+    _check_box_inputs(camera_points, mask_probs, boxes, image_index)
+    if num_points < 1 or normal_step < 1 or not 0 < max_slope < 90 or not 0 <= mask_threshold <= 1:
+        raise ValueError(
+            f"num_points and normal_step must be >= 1, max_slope in (0, 90) degrees and mask_threshold in [0, 1], "
+            f"got {num_points}, {normal_step}, {max_slope} and {mask_threshold}"
+        )
+    height, width = camera_points.shape[-2:]
+    u, v, used = _lattice(boxes.to(torch.float64), num_points)
+    col = u.floor().long().clamp(0, width - 1)
+    row = v.floor().long().clamp(0, height - 1)
+    flat = camera_points.flatten(2)  # [B, 3, H*W]
+
+    def at(r: Tensor, c: Tensor) -> Tensor:
+        pixel = r.clamp(0, height - 1) * width + c.clamp(0, width - 1)
+        return flat[image_index[:, None], :, pixel]  # [K, N, 3]
+
+    centre = at(row, col)
+    step = normal_step
+    left, right, up, down = at(row, col - step), at(row, col + step), at(row - step, col), at(row + step, col)
+    normal = torch.linalg.cross(right - left, down - up, dim=-1)
+    normal = torch.where((normal * centre).sum(-1, keepdim=True) > 0, -normal, normal)
+    length = normal.norm(dim=-1, keepdim=True)
+    normal = normal / length.clamp_min(1e-12)
+    depths = torch.stack([p[..., 2] for p in (centre, left, right, up, down)])
+    measured = (depths > 0).all(dim=0) & (length[..., 0] > 0)
+    # the rays' angular step to the neighbours is exact whatever the depth, so the depth step a
+    # surface at max_slope would give is known at each point
+    ray = lambda p: p[..., :2] / p[..., 2:].clamp_min(1e-9)  # noqa: E731
+    spread = torch.maximum((ray(right) - ray(left)).norm(dim=-1), (ray(down) - ray(up)).norm(dim=-1)) / 2
+    limit = math.tan(math.radians(max_slope)) * centre[..., 2] * spread
+    jump = (depths[1:] - depths[:1]).abs().amax(dim=0)
+    smooth = jump <= limit
+    # box-local mask coordinates of each pixel's centre, for grid_sample's align_corners=False
+    x1, y1, x2, y2 = boxes.to(torch.float64).unbind(-1)
+    gx = 2 * (col + 0.5 - x1[:, None]) / (x2 - x1).clamp_min(1e-6)[:, None] - 1
+    gy = 2 * (row + 0.5 - y1[:, None]) / (y2 - y1).clamp_min(1e-6)[:, None] - 1
+    grid = torch.stack((gx, gy), dim=-1)[:, None].to(mask_probs.dtype)  # [K, 1, N, 2]
+    prob = torch.nn.functional.grid_sample(mask_probs[:, None], grid, mode="bilinear", align_corners=False)[:, 0, 0]
+    inside = (col >= 0) & used
+    weights = prob * (prob >= mask_threshold) * (measured & smooth & inside)
+    pixels = torch.where(used, row * width + col, torch.full_like(row, -1))
+    dtype = camera_points.dtype
+    return ObservedPoints(centre.to(dtype), (normal * measured[..., None]).to(dtype), weights.to(dtype), pixels)
+
+
+def distinct_pixel_count(pixels: Tensor, weights: Tensor) -> Tensor:
+    """``[K]`` how many distinct pixels carry weight in each row (repeated samples count once).
+
+    Args:
+        pixels (Tensor): ``[K, N]`` int64 pixel indices.
+        weights (Tensor): ``[K, N]`` weights; 0 excludes a sample.
+
+    Returns:
+        Tensor: ``[K]`` int64.
+    """
+    if pixels.shape != weights.shape or pixels.ndim != 2:
+        raise ValueError(f"pixels and weights must both be [K, N], got {tuple(pixels.shape)} and {tuple(weights.shape)}")
+    marked = torch.where(weights > 0, pixels, torch.full_like(pixels, -1)).sort(dim=1).values
+    first = torch.ones_like(marked, dtype=torch.bool)
+    first[:, 1:] = marked[:, 1:] != marked[:, :-1]
+    return (first & (marked >= 0)).sum(dim=1)
+
+
+def visible_model_points(
     model_points: Tensor,
-    observed: Tensor,
-    weights: Tensor,
     rotations: Tensor,
     translations: Tensor,
     *,
-    normals: Optional[Tensor] = None,
+    cells: int = 16,
+    depth_margin: float = 0.05,
+    max_slope: float = 45.0,
+) -> Tensor:
+    """Which model points the camera sees under a pose: the front of a coarse z-buffer.
+
+    The posed points are binned by their viewing ray on a ``cells x cells`` grid over the
+    object's extent. A point is visible where it lies no deeper behind the nearest point of
+    its bin than ``depth_margin`` times the object's size plus the depth that a surface at
+    ``max_slope`` degrees to the image plane spans across one bin. Back faces, and parts
+    hidden behind the object itself, are not visible, so ICP never pairs them with the
+    observed surface. A small ``max_slope`` also leaves out the deep end of steep front
+    faces, which matters less than a back face far from its true place (the coarse steps of
+    :func:`refine_on_depth`); a large one keeps every front point (its fine steps).
+
+    Args:
+        model_points (Tensor): ``[K, P, 3]`` object-frame points.
+        rotations (Tensor): ``[K, 3, 3]``.
+        translations (Tensor): ``[K, 3]`` metres.
+        cells (int): bins along each side of the grid.
+        depth_margin (float): the visible layer's depth beyond the slope's, a fraction of the
+            object's size.
+        max_slope (float): degrees in ``[0, 90)``.
+
+    Returns:
+        Tensor: ``[K, P]`` bool.
+    """
+    if cells < 1 or depth_margin < 0 or not 0 <= max_slope < 90:
+        raise ValueError(f"cells must be >= 1, depth_margin >= 0 and max_slope in [0, 90), got {cells}, {depth_margin}, {max_slope}")
+    num, count = model_points.shape[:2]
+    if num == 0 or count == 0:
+        return torch.ones(num, count, dtype=torch.bool, device=model_points.device)
+    placed = transform_points(rotations, translations, model_points)
+    depth = placed[..., 2]
+    ray = placed[..., :2] / depth[..., None].clamp_min(1e-6)
+    low, high = ray.amin(dim=1, keepdim=True), ray.amax(dim=1, keepdim=True)
+    cell = ((ray - low) / (high - low).clamp_min(1e-12) * cells).long().clamp(0, cells - 1)
+    bin_index = cell[..., 1] * cells + cell[..., 0] + cells * cells * torch.arange(num, device=depth.device)[:, None]
+    nearest = torch.full((num * cells * cells,), float("inf"), dtype=depth.dtype, device=depth.device)
+    nearest = nearest.scatter_reduce(0, bin_index.flatten(), depth.flatten(), reduce="amin")
+    size = (model_points.amax(dim=1) - model_points.amin(dim=1)).norm(dim=-1)  # [K]
+    bin_width = (high - low).amax(dim=-1)[:, 0] / cells * depth.median(dim=1).values  # [K] metres
+    margin = depth_margin * size + math.tan(math.radians(max_slope)) * bin_width
+    return depth <= nearest[bin_index] + margin[:, None]
+
+
+# the coarse steps start far from the pose: a back face matched there pulls hardest, so they
+# keep only the front layer; the fine steps keep every front point, for the accuracy
+_COARSE_VISIBILITY = dict(cells=8, depth_margin=0.15, max_slope=0.0)
+_FINE_VISIBILITY = dict(cells=16, depth_margin=0.05, max_slope=45.0)
+
+
+class Correspondences(NamedTuple):
+    """Object coordinates paired with camera points (e.g. the abc head's on its RoI grid).
+
+    Attributes:
+        obj_points (Tensor): ``[K, N, 3]`` object-frame points.
+        cam_points (Tensor): ``[K, N, 3]`` their camera-frame correspondences.
+        weights (Tensor): ``[K, N]`` non-negative weights.
+    """
+
+    obj_points: Tensor
+    cam_points: Tensor
+    weights: Tensor
+
+
+def _stride(points: Tensor, count: int) -> Tensor:
+    """``points[:, idx]`` at ``count`` evenly strided indices of the second dim (all if fewer)."""
+    if points.shape[1] <= count:
+        return points
+    index = torch.linspace(0, points.shape[1] - 1, count, device=points.device).round().long()
+    return points[:, index]
+
+
+def _weighted_median(values: Tensor, weights: Tensor) -> Tensor:
+    """``[K]`` median of each row's values that carry weight; NaN where none does."""
+    masked = torch.where(weights > 0, values, torch.full_like(values, float("nan")))
+    return masked.nanmedian(dim=-1).values
+
+
+def _compact(observed: ObservedPoints) -> ObservedPoints:
+    """The weighted points of each row first, truncated to the largest count of any row."""
+    counted = observed.weights > 0
+    order = counted.to(torch.int8).argsort(dim=1, descending=True, stable=True)[:, : max(int(counted.sum(1).max()), 1)]
+    return ObservedPoints(*(x.gather(1, order[..., None].expand(-1, -1, 3)) if x.ndim == 3 else x.gather(1, order) for x in observed))
+
+
+def _robust_icp(
+    model_points: Tensor,
+    observed: ObservedPoints,
+    R: Tensor,
+    t: Tensor,
+    active: Tensor,
+    *,
+    iterations: int,
+    keep: float,
+    min_scale: float,
+    tolerance: Tuple[float, float],
+    point_weight: float,
+    visibility: dict,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Point-to-plane ICP of the visible model points, with trimming and Cauchy weights; each
+    row stops once a step moves it less than ``tolerance`` (radians, metres). Returns the
+    poses and which rows failed (a non-finite step)."""
+    failed = torch.zeros_like(active)
+    running = active.clone()
+    for _ in range(iterations):
+        rows = torch.where(running)[0]
+        if rows.numel() == 0:
+            break
+        model, Rr, tr = model_points[rows], R[rows], t[rows]
+        points, normals, weights = observed.points[rows], observed.normals[rows], observed.weights[rows]
+        visible = visible_model_points(model, Rr, tr, **visibility)
+        # the visible points first, so the search covers only as many columns as the row with most
+        order = visible.to(torch.int8).argsort(dim=1, descending=True, stable=True)[:, : int(visible.sum(1).max())]
+        front = model.gather(1, order[..., None].expand(-1, -1, 3))
+        matched, distance = nearest_model_points(front, Rr, tr, points, visible=visible.gather(1, order))
+        kept = _trimmed(distance, weights, keep)
+        residual = ((transform_points(Rr, tr, matched) - points) * normals).sum(dim=-1)
+        spread = torch.nan_to_num(1.4826 * _weighted_median(residual.abs(), kept), nan=min_scale).clamp_min(min_scale)
+        robust = kept / (1 + (residual / spread[:, None]).square())
+        R_new, t_new = _point_to_plane_step(matched, points, normals, robust, Rr, tr, point_weight)
+        finite = torch.isfinite(R_new).all(dim=(1, 2)) & torch.isfinite(t_new).all(dim=1)
+        R_new = torch.where(finite[:, None, None], R_new, Rr)
+        t_new = torch.where(finite[:, None], t_new, tr)
+        cos = (((Rr.transpose(1, 2) @ R_new).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
+        settled = (torch.arccos(cos) < tolerance[0]) & ((t_new - tr).norm(dim=-1) < tolerance[1])
+        R, t = R.index_copy(0, rows, R_new), t.index_copy(0, rows, t_new)
+        failed = failed.index_copy(0, rows, failed[rows] | ~finite)
+        running = running.index_copy(0, rows, running[rows] & finite & ~settled)
+    return R, t, failed
+
+
+def _recentred(model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor) -> Tensor:
+    """Translations that put the visible model points' centroid on the observed points'."""
+    visible = visible_model_points(model_points, R, t).to(model_points.dtype)
+    model_centre = (visible[..., None] * transform_points(R, t, model_points)).sum(1) / visible.sum(1, keepdim=True).clamp_min(1)
+    w = observed.weights
+    observed_centre = (w[..., None] * observed.points).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-12)
+    has_points = (w > 0).any(dim=1, keepdim=True)
+    return torch.where(has_points, t + observed_centre - model_centre, t)
+
+
+def _start_score(model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor, keep: float, correspondences, weight: float) -> Tensor:
+    """:func:`depth_residual` against the visible model points, plus ``weight`` times
+    :func:`correspondence_residual` when correspondences are given."""
+    score = depth_residual(model_points, observed.points, observed.weights, R, t, keep=keep, visible=True)
+    if correspondences is not None and weight > 0:
+        score = score + weight * correspondence_residual(*correspondences, R, t, keep=keep)
+    return score
+
+
+def _check_start_pose(R: Tensor, t: Tensor, num: int, what: str = "the starting pose") -> None:
+    _check_pose(R, t, num)
+    if not (torch.isfinite(R).all() and torch.isfinite(t).all()):
+        raise ValueError(f"{what} holds NaN or inf")
+    if num:
+        R64 = R.detach().to(torch.float64)
+        orthogonal = (R64 @ R64.transpose(1, 2) - torch.eye(3, dtype=R64.dtype, device=R64.device)).abs().amax(dim=(1, 2))
+        det = torch.linalg.det(R64)
+        bad = (orthogonal > 1e-3) | ((det - 1).abs() > 1e-3)
+        if bad.any():
+            rows = torch.where(bad)[0].tolist()
+            raise ValueError(
+                f"{what}: rows {rows[:8]} are not proper rotations (R R^T = I within 1e-3 and det R = +1; "
+                f"det = {[round(float(d), 3) for d in det[bad][:8]]})"
+            )
+
+
+def refine_on_depth(
+    model_points: Tensor,
+    camera_points: Tensor,
+    mask_probs: Tensor,
+    boxes: Tensor,
+    image_index: Tensor,
+    rotations: Tensor,
+    translations: Tensor,
+    *,
+    num_points: int = 1024,
+    mask_threshold: float = 0.5,
     turns: Optional[Tensor] = None,
-    obj_points: Optional[Tensor] = None,
+    correspondences: Optional[Correspondences] = None,
     correspondence_weight: float = 0.0,
-    coarse_iterations: int = 5,
+    recentre: bool = True,
     coarse_points: int = 128,
-    iterations: int = 10,
-    keep: float = 0.8,
-    min_points: int = 3,
-) -> Tuple[RigidFit, Tensor]:
-    """ICP from many starting rotations, per detection: the best explains the depth.
+    coarse_iterations: int = 10,
+    iterations: int = 20,
+    keep: float = 0.9,
+    min_scale: float = 0.002,
+    tolerance: Tuple[float, float] = (5e-4, 1e-4),
+    point_weight: float = 0.1,
+    fine_point_weight: float = 0.01,
+    min_points: int = 16,
+) -> RigidFit:
+    """Refine poses against the frame's depth inside each detection's mask, at full resolution.
 
-    ICP only refines: from a rotation a quarter turn off it settles on a wrong pose. This
-    starts it from the given pose turned by each of ``turns`` in the object frame,
-    ``R_h = R T_h``, with ``t_h`` keeping the model's centroid where the given pose put it,
-    runs ``coarse_iterations`` steps of :func:`icp` from each with ``coarse_points`` of the
-    model points (evenly strided), keeps the start whose result scores best
-    (:func:`pose_score`) and refines it with ``iterations`` steps on every model point. The
-    work is fixed, ``K x H`` coarse problems, so a batch stays in step.
+    1. **Observed points**: up to ``num_points`` per detection on an even lattice of its box
+       (:func:`sample_box_points`), weighted by the mask probability and valid depth, with
+       normals from the full-resolution depth; points on depth edges (mixed pixels along
+       silhouettes) are dropped.
+    2. **Starts**: the given pose, or with ``turns`` the given pose turned by each of them in
+       the object frame (``R T_h``, the model's centroid kept where the given pose put it);
+       with ``recentre`` each start's translation first moves the visible model points'
+       centroid onto the observed points' (a coarse global step that takes out most of a
+       translation error).
+    3. **Coarse**: ``coarse_iterations`` ICP steps from every start on ``coarse_points`` model
+       points and a quarter of the observed points; the start whose result leaves the
+       smallest residual (the visible model's trimmed depth residual, plus
+       ``correspondence_weight`` times the residual of ``correspondences``) is kept.
+    4. **Fine**: ICP on every model point and observed point until a step moves the pose less
+       than ``tolerance``, at most ``iterations`` steps; each detection stops on its own.
 
-    Convention: see the module docstring.
+    Every ICP step pairs each observed point with the nearest model point that the camera
+    sees under the current pose (:func:`visible_model_points`), so back faces never match the
+    observed surface; drops the ``1 - keep`` farthest pairs; weights the rest by a Cauchy
+    kernel of their point-to-plane residual (scale: 1.4826 times their median, at least
+    ``min_scale``); and takes one Gauss-Newton point-to-plane step.
+
+    Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; boxes are in the camera
+    points' pixels (torchvision's box convention, see :func:`sample_box_points`).
 
     Args:
         model_points (Tensor): ``[K, P, 3]`` each detection's object model points.
-        observed (Tensor): ``[K, N, 3]`` camera-frame points seen on each detection.
-        weights (Tensor): ``[K, N]`` non-negative weights of the observed points.
-        rotations (Tensor): ``[K, 3, 3]`` the pose the turns start from.
-        translations (Tensor): ``[K, 3]`` metres.
-        normals (Tensor, optional): ``[K, N, 3]`` observed normals (point-to-plane, as :func:`icp`).
-        turns (Tensor, optional): ``[H, 3, 3]`` object-frame rotations; default
-            :func:`cube_rotations` (24, the identity among them).
-        obj_points (Tensor, optional): ``[K, N, 3]`` predicted object coordinates of the
-            observed points, for :func:`pose_score`'s correspondence term.
-        correspondence_weight (float): that term's weight (0: the depth alone).
-        coarse_iterations (int): ICP steps from each start.
-        coarse_points (int): model points in those steps.
-        iterations (int): ICP steps of the chosen start, on every model point.
-        keep (float): fraction of the weighted pairs kept, as :func:`icp`.
-        min_points (int): fewer weighted observed points keep the given pose, not valid.
+        camera_points (Tensor): ``[B, 3, H, W]`` the frames' camera points ``(x, y, d)`` at full
+            resolution (metres; 0 where depth is missing).
+        mask_probs (Tensor): ``[K, M, M]`` box-local mask probabilities.
+        boxes (Tensor): ``[K, 4]`` ``(x1, y1, x2, y2)`` in the camera points' pixels.
+        image_index (Tensor): ``[K]`` int64, the image of each detection.
+        rotations (Tensor): ``[K, 3, 3]`` starting rotations (proper).
+        translations (Tensor): ``[K, 3]`` starting translations (metres).
+        num_points (int): observed points per detection, at most.
+        mask_threshold (float): mask probability below which a pixel does not count.
+        turns (Tensor, optional): ``[H, 3, 3]`` object-frame rotations to start from (e.g.
+            :func:`cube_rotations`); default the given pose alone.
+        correspondences (Correspondences, optional): for the choice among starts.
+        correspondence_weight (float): their residual's weight in that choice, ``>= 0``.
+        recentre (bool): the coarse translation step of 2.
+        coarse_points (int): model points in the coarse steps.
+        coarse_iterations (int): ICP steps from each start (0 skips the coarse stage).
+        iterations (int): the fine stage's cap.
+        keep (float): fraction of the weighted pairs kept each step, in ``(0, 1]``.
+        min_scale (float): the robust kernel's smallest scale, metres (the depth noise).
+        tolerance (tuple[float, float]): a detection stops once a step turns it less than
+            ``tolerance[0]`` radians and moves it less than ``tolerance[1]`` metres.
+        min_points (int): fewer distinct weighted pixels keep the starting pose, not valid.
 
     Returns:
-        tuple[RigidFit, Tensor]: the chosen, refined poses (``valid`` as :func:`icp`'s) and
-        their ``[K]`` scores (metres).
+        RigidFit: ``rotations [K, 3, 3]`` (proper), ``translations [K, 3]`` and ``valid [K]``:
+        False where fewer than ``min_points`` distinct pixels counted or a step failed; such
+        rows hold the starting pose.
     """
-    _check_icp_inputs(model_points, observed, weights, rotations, translations)
-    if turns is None:
-        turns = cube_rotations(dtype=rotations.dtype, device=rotations.device)
-    if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
-        raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
-    if coarse_iterations < 0 or coarse_points < 1:
+    num = boxes.shape[0] if boxes.ndim == 2 else -1
+    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3 or model_points.shape[1] == 0:
+        raise ValueError(f"model_points must be [K={num}, P, 3] with P >= 1, got {tuple(model_points.shape)}")
+    if not torch.isfinite(model_points).all():
+        raise ValueError("model_points holds NaN or inf")
+    _check_start_pose(rotations, translations, num)
+    _check_min_points(min_points)
+    if not (0 < keep <= 1) or iterations < 0 or coarse_iterations < 0 or coarse_points < 1 or not min_scale > 0:
         raise ValueError(
-            f"coarse_iterations must be >= 0 and coarse_points >= 1, got {coarse_iterations} and {coarse_points}"
+            f"keep must be in (0, 1], iterations and coarse_iterations >= 0, coarse_points >= 1 and min_scale > 0, "
+            f"got {keep}, {iterations}, {coarse_iterations}, {coarse_points} and {min_scale}"
         )
-    num, hypotheses = rotations.shape[0], turns.shape[0]
-    centroid = model_points.mean(dim=1)  # [K, 3]
-    placed_centroid = (rotations @ centroid[..., None])[..., 0] + translations
-    starts = (rotations[:, None] @ turns.to(rotations)[None]).flatten(0, 1)  # [K*H, 3, 3]
+    if not (math.isfinite(correspondence_weight) and correspondence_weight >= 0):
+        raise ValueError(f"correspondence_weight must be finite and >= 0, got {correspondence_weight}")
+    if turns is not None:
+        if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
+            raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
+        _check_start_pose(turns, torch.zeros(turns.shape[0], 3, dtype=turns.dtype, device=turns.device), turns.shape[0], "turns")
+    observed = sample_box_points(camera_points, mask_probs, boxes, image_index, num_points=num_points, mask_threshold=mask_threshold)
+    if num == 0:
+        return RigidFit(rotations, translations, torch.zeros(0, dtype=torch.bool, device=rotations.device))
+    valid = distinct_pixel_count(observed.pixels, observed.weights) >= min_points
+    dtype = rotations.dtype
+    # one dtype, the camera points'; each Gauss-Newton step solves in float64 all the same
+    work = camera_points.dtype
+    model = model_points.to(work)
+    R, t = rotations.to(work), translations.to(work)
+    if turns is None:
+        turns = torch.eye(3, dtype=R.dtype, device=R.device)[None]
+    centroid = model.mean(dim=1)
+    placed_centroid = (R @ centroid[..., None])[..., 0] + t
+    R = (R[:, None] @ turns.to(R)[None]).flatten(0, 1)  # [K*H, 3, 3], detection-major
+    t = placed_centroid.repeat_interleave(turns.shape[0], 0) - (R @ centroid.repeat_interleave(turns.shape[0], 0)[..., None])[..., 0]
+    observed = _compact(observed)
+    if recentre:
+        # each start twice: as it is, and moved onto the observed points, for occlusion and a
+        # truncated view shift the observed centroid and only the residual can tell which is right
+        starts = turns.shape[0]
+        model_h = model.repeat_interleave(starts, 0)
+        observed_h = ObservedPoints(*(x.repeat_interleave(starts, 0) for x in observed))
+        moved = _recentred(model_h, observed_h, R, t)
+        R = torch.stack((R.view(num, starts, 3, 3), R.view(num, starts, 3, 3)), dim=2).flatten(0, 2)
+        t = torch.stack((t.view(num, starts, 3), moved.view(num, starts, 3)), dim=2).flatten(0, 2)
+    hypotheses = R.shape[0] // max(num, 1) if num else 1
 
-    def each(x: Optional[Tensor]) -> Optional[Tensor]:
-        return None if x is None else x.repeat_interleave(hypotheses, dim=0)
+    def each(x):
+        return x if hypotheses == 1 else x.repeat_interleave(hypotheses, dim=0)
 
-    start_t = each(placed_centroid) - (starts @ each(centroid)[..., None])[..., 0]
-    stride = torch.linspace(0, model_points.shape[1] - 1, min(coarse_points, model_points.shape[1]))
-    coarse_model = model_points[:, stride.round().long().to(model_points.device)]
-    coarse_model, coarse_observed, coarse_weights = each(coarse_model), each(observed), each(weights)
-    coarse = icp(
-        coarse_model, coarse_observed, coarse_weights, starts, start_t, normals=each(normals),
-        iterations=coarse_iterations, keep=keep, min_points=min_points,
-    )  # fmt: skip
-    coarse_scores = pose_score(
-        coarse_model, coarse_observed, coarse_weights, coarse.rotations, coarse.translations,
-        obj_points=each(obj_points), correspondence_weight=correspondence_weight, keep=keep,
-    ).view(num, hypotheses)  # fmt: skip
-    rows = torch.arange(num, device=rotations.device)
-    best = coarse_scores.argmin(dim=1)
-    refined = icp(
-        model_points, observed, weights, coarse.rotations.view(num, hypotheses, 3, 3)[rows, best],
-        coarse.translations.view(num, hypotheses, 3)[rows, best], normals=normals, iterations=iterations, keep=keep,
-        min_points=min_points,
-    )  # fmt: skip
-    R = torch.where(refined.valid[:, None, None], refined.rotations, rotations)
-    t = torch.where(refined.valid[:, None], refined.translations, translations)
-    scores = pose_score(
-        model_points, observed, weights, R, t, obj_points=obj_points, correspondence_weight=correspondence_weight, keep=keep
+    starts_observed = ObservedPoints(*(each(x) for x in observed))
+    starts_model = each(model)
+    failed = torch.zeros(num * hypotheses, dtype=torch.bool, device=R.device)
+    if coarse_iterations > 0:
+        coarse_observed = ObservedPoints(*(x[:, ::4] for x in starts_observed))
+        R, t, failed = _robust_icp(
+            _stride(starts_model, coarse_points), coarse_observed, R, t, each(valid), iterations=coarse_iterations,
+            keep=keep, min_scale=min_scale, tolerance=tolerance, point_weight=point_weight, visibility=_COARSE_VISIBILITY,
+        )  # fmt: skip
+    if hypotheses > 1:
+        scores = _start_score(
+            starts_model, starts_observed, R, t, keep,
+            None if correspondences is None else Correspondences(*(each(x.to(work)) for x in correspondences)),
+            correspondence_weight,
+        ).view(num, hypotheses)  # fmt: skip
+        scores = torch.where(failed.view(num, hypotheses), torch.full_like(scores, float("inf")), scores)
+        best = scores.argmin(dim=1) + hypotheses * torch.arange(num, device=R.device)
+        R, t, failed = R[best], t[best], failed[best]
+    R, t, fine_failed = _robust_icp(
+        model, observed, R, t, valid & ~failed, iterations=iterations, keep=keep, min_scale=min_scale,
+        tolerance=tolerance, point_weight=fine_point_weight, visibility=_FINE_VISIBILITY,
     )
-    return RigidFit(R, t, refined.valid), scores
+    valid = valid & ~failed & ~fine_failed
+    R = torch.where(valid[:, None, None], R, rotations.to(work))
+    t = torch.where(valid[:, None], t, translations.to(work))
+    return RigidFit(R.to(dtype), t.to(translations.dtype), valid)

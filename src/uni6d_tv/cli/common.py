@@ -88,12 +88,12 @@ def json_object(text: str, option: str, *, expected: str = "a JSON object") -> D
 
 
 def pose_source(text: str) -> str:
-    """argparse type of ``--pose-source``: one of :data:`uni6d_tv.pose.POSE_SOURCES`.
+    """argparse type of ``--pose-source``: one of :data:`uni6d_tv.models.POSE_SOURCES`.
 
     The list is read when a value is parsed, not when the parser is built, so that building
     the ``uni6d`` parser imports no torch.
     """
-    from ..pose import POSE_SOURCES
+    from ..models.pose_sources import POSE_SOURCES
 
     if text not in POSE_SOURCES:
         raise argparse.ArgumentTypeError(f"expected one of {', '.join(POSE_SOURCES)}, got {text!r}")

@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
     model, spec, checkpoint = load_model(args.checkpoint, arch_prefix="uni6d")
     if args.pose_source is not None:
         model.pose_source = args.pose_source
-    compare = not args.no_pose_source_table and model.roi_heads.point_channels is not None
+    compare = not args.no_pose_source_table and model.roi_heads.object_points is not None
     obj_ids = (checkpoint.get("metadata") or {}).get("obj_ids")
     label_map = {int(obj_id): int(label) for label, obj_id in obj_ids.items()} if obj_ids else None
     dataset = open_dataset(

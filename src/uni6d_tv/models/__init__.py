@@ -6,15 +6,8 @@ Importing this package registers ``uni6d_resnet50_fpn`` and ``uni6d_resnet18_fpn
 
 from .heads import ABCPredictor, RTPredictor
 from .position_conv import PositionCachedConv2d
-from .roi_heads import (
-    DEFAULT_POSE_SOURCE,
-    loss_abc,
-    loss_rt,
-    pose_output_keys,
-    POSE_SOURCES,
-    project_obj_coords_on_boxes,
-    Uni6DRoIHeads,
-)
+from .pose_sources import DEFAULT_POSE_SOURCE, pose_output_keys, POSE_SOURCES
+from .roi_heads import loss_abc, loss_rt, project_obj_coords_on_boxes, Uni6DRoIHeads
 from .transform import Uni6DTransform
 from .uni6d import (
     LOSS_WEIGHT_GROUPS,

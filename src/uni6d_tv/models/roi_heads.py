@@ -17,57 +17,28 @@ from torch import nn, Tensor
 from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_inference, maskrcnn_loss, RoIHeads
 from torchvision.ops import roi_align
 
+from torchvision.models.detection.transform import resize_boxes
+
 from ..geometry import (
-    depth_normals,
     quaternion_to_rotation_matrix,
     rotation_6d_to_matrix,
     rotation_matrix_to_quaternion,
     transform_points,
 )
-from ..pose import POSE_SOURCES, fit_rigid_irls, icp, icp_search, pose_score, sample_roi_grid
+from ..pose import Correspondences, roi_grid_pixels, sample_roi_grid
+from .pose_sources import (
+    DEFAULT_POSE_SOURCE,
+    MASK_THRESHOLD,
+    POSE_SOURCES,
+    PoseEstimate,
+    PoseInputs,
+    estimate_poses,
+    pose_output_keys,
+    required_sources,
+)
 from .validation import check_object_points, check_targets
 
-__all__ = ["DEFAULT_POSE_SOURCE", "POSE_SOURCES", "pose_output_keys", "loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
-
-_ABC_SOURCES = ("abc", "abc+icp", "auto")
-
-#: The pose source of a model built without one (where it has the xy channels and model
-#: points): on 0.6.0's full demo it scored ADD(S) AUC 77.9 against the RT head's 20.9 and
-#: rt+icp's 21.9, with a mean rotation error of 21° against their 124° / 128°; "auto" scores
-#: a little higher (ADD-S AUC 90.2 against 88.3) at 2.6 times the added CPU time at 640x480
-#: with 20 detections (BENCHMARKS.md, 0.6.0).
-DEFAULT_POSE_SOURCE = "abc+icp"
-
-# the fit's settings: on 30 % outliers IRLS matched the accuracy of RANSAC (64 hypotheses) in
-# half its time (measured for issue 10; RANSAC is the better one from about 50 % outliers)
-_MIN_FIT_CELLS = 16
-_MASK_THRESHOLD = 0.5
-_IRLS_ITERATIONS = 10
-_IRLS_SCALE_M = 0.005
-_ICP_ITERATIONS = 10
-_ICP_KEEP = 0.9
-# "auto"'s search: 24 quarter-turn starts, each 5 ICP steps on 128 model points, and the pose
-# score's weight on the abc correspondences: 0.1 against 0.05 and 0.2 on the 0.6.0 demos'
-# checkpoints; depth alone picks a shape's look-alike rotations (BENCHMARKS.md, 0.6.0)
-_SEARCH_ITERATIONS = 5
-_SEARCH_POINTS = 128
-_CORRESPONDENCE_WEIGHT = 0.1
-
-
-def pose_output_keys(source: str) -> Tuple[str, str, str]:
-    """The output keys of one pose source's candidate (``return_pose_candidates``).
-
-    Args:
-        source (str): one of :data:`POSE_SOURCES`.
-
-    Returns:
-        tuple[str, str, str]: the rotation, translation and fallback keys, e.g.
-        ``("rotations_abc_icp", "translations_abc_icp", "pose_fallback_abc_icp")``.
-    """
-    if source not in POSE_SOURCES:
-        raise ValueError(f"unknown pose source {source!r}; expected one of {list(POSE_SOURCES)}")
-    suffix = source.replace("+", "_")
-    return f"rotations_{suffix}", f"translations_{suffix}", f"pose_fallback_{suffix}"
+__all__ = ["loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
 
 
 def _zero_loss(*predictions: Tensor) -> Tensor:
@@ -275,20 +246,15 @@ class Uni6DRoIHeads(RoIHeads):
     ``obj_coords`` ``[N, 3, M, M]``, the predicted object coordinates on each box's RoI grid
     (the abc head is otherwise skipped at inference).
 
-    ``pose_source`` says where ``rotations`` / ``translations`` / ``quaternions`` come from
-    (:data:`POSE_SOURCES`): ``"rt"`` the RT head, as in the paper; ``"abc"`` a robust rigid fit
-    (:func:`~uni6d_tv.pose.fit_rigid_irls`) of the abc head's object coordinates to the camera
-    points ``(x, y, d)`` of the input, sampled on the same RoI grid and weighted by the
-    predicted mask and valid depth; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by
-    trimmed point-to-plane ICP (:func:`~uni6d_tv.pose.icp`, the normals from the grid's
-    neighbouring cells) of the class's model points against those camera points; ``"auto"`` per detection the best-scoring
-    (:func:`~uni6d_tv.pose.pose_score`: the depth residual and a little of the abc
-    correspondences' residual) of those and of :func:`~uni6d_tv.pose.icp_search` from the
-    ``"abc"`` pose turned by each of the 24 quarter turns. Every detection also gets the RT head's own pose,
-    ``rotations_rt`` ``[N, 3, 3]`` and ``translations_rt`` ``[N, 3]``, and ``pose_fallback``
-    ``[N]`` bool: True where fewer than 16 grid cells had mask and depth, so the pose is the RT
-    head's. With ``return_pose_candidates`` every source's pose is returned as well, under
-    :func:`pose_output_keys`.
+    ``pose_source`` says where ``rotations`` / ``translations`` / ``quaternions`` come from:
+    one of :data:`~uni6d_tv.models.pose_sources.POSE_SOURCES`, described in
+    :mod:`uni6d_tv.models.pose_sources`. Every source but ``"rt"`` reads the frames' camera
+    points at full resolution, which :class:`~uni6d_tv.models.Uni6D` passes as
+    ``camera_points``. Every detection also gets the RT head's own pose, ``rotations_rt``
+    ``[N, 3, 3]`` and ``translations_rt`` ``[N, 3]``, and ``pose_fallback`` ``[N]`` bool: True
+    where the source could not fit and kept the pose it started from. With
+    ``return_pose_candidates`` every source's pose is returned as well, under
+    :func:`~uni6d_tv.models.pose_sources.pose_output_keys`.
 
     The first arguments are :class:`~torchvision.models.detection.roi_heads.RoIHeads`'s.
 
@@ -313,13 +279,8 @@ class Uni6DRoIHeads(RoIHeads):
         abc_rois_per_image (int, optional): in training, the abc head runs on at most this many
             of each image's positive RoIs, drawn at random; None runs it on all of them.
         pose_source (str, optional): one of :data:`POSE_SOURCES`, see above; None (default)
-            is :data:`DEFAULT_POSE_SOURCE` where the model has ``point_channels`` and
-            ``object_points``, else ``"rt"``.
+            is :data:`DEFAULT_POSE_SOURCE` where the model has ``object_points``, else ``"rt"``.
         return_pose_candidates (bool): also return every pose source's candidate.
-        point_channels (sequence of 3 (int, float, float), optional): for each of the camera
-            point's ``x``, ``y`` and ``d``, the network input channel holding it and that
-            channel's normalisation ``(mean, std)``, metres. Needed by every pose source but
-            ``"rt"``.
     """
 
     def __init__(
@@ -351,7 +312,6 @@ class Uni6DRoIHeads(RoIHeads):
         abc_rois_per_image: Optional[int] = None,
         pose_source: Optional[str] = None,
         return_pose_candidates: bool = False,
-        point_channels: Optional[Sequence[Tuple[int, float, float]]] = None,
     ):
         super().__init__(
             box_roi_pool,
@@ -385,9 +345,6 @@ class Uni6DRoIHeads(RoIHeads):
         self.abc_input_channels = list(abc_input_channels)
         self.register_buffer("symmetric", symmetric.to(torch.bool))
         self.register_buffer("object_points", object_points)
-        self.point_channels = None if point_channels is None else [tuple(c) for c in point_channels]
-        if self.point_channels is not None and len(self.point_channels) != 3:
-            raise ValueError(f"point_channels must give x, y and d as (channel, mean, std), got {point_channels}")
         self.return_pose_candidates = return_pose_candidates
         self.pose_source = pose_source
 
@@ -395,26 +352,23 @@ class Uni6DRoIHeads(RoIHeads):
     def pose_source(self) -> str:
         """Where the inference poses come from: one of :data:`POSE_SOURCES`.
 
-        Unset (None), it is :data:`DEFAULT_POSE_SOURCE` where the model has the camera-point
-        channels and model points, else ``"rt"``.
+        Unset, it is :data:`DEFAULT_POSE_SOURCE` where the model has model points, else ``"rt"``.
         """
-        if self._pose_source is not None:
-            return self._pose_source
-        return DEFAULT_POSE_SOURCE if self.point_channels is not None and self.object_points is not None else "rt"
+        if self.requested_pose_source is not None:
+            return self.requested_pose_source
+        return DEFAULT_POSE_SOURCE if self.object_points is not None else "rt"
 
     @pose_source.setter
     def pose_source(self, value: Optional[str]) -> None:
-        if value is None:
-            self._pose_source = None
-            return
-        if value not in POSE_SOURCES:
+        if value is not None and value not in POSE_SOURCES:
             raise ValueError(f"pose_source must be one of {list(POSE_SOURCES)}, got {value!r}")
-        if value != "rt" and self.point_channels is None:
-            raise ValueError(
-                f"pose_source {value!r} fits the pose to the camera points, but this model's network input has no "
-                "x and y channels (point_channels is None): use pose_source='rt', or a channel config with xy"
-            )
-        self._pose_source = value
+        #: the pose source set by the user, or None for the default (:attr:`pose_source`)
+        self.requested_pose_source = value
+
+    @property
+    def fits_poses(self) -> bool:
+        """Whether inference runs a pose source beyond the RT head (and so needs ``camera_points``)."""
+        return self.return_pose_candidates or self.pose_source != "rt"
 
     # --- targets -----------------------------------------------------------------------------
     def check_targets(
@@ -442,6 +396,8 @@ class Uni6DRoIHeads(RoIHeads):
         image_shapes: List[Tuple[int, int]],
         targets: Optional[List[Dict[str, Tensor]]] = None,
         network_input: Optional[Tensor] = None,
+        camera_points: Optional[Tensor] = None,
+        original_image_sizes: Optional[List[Tuple[int, int]]] = None,
     ) -> Tuple[List[Dict[str, Tensor]], Dict[str, Tensor]]:
         """Detect, segment and estimate poses (see the class docstring for the outputs).
 
@@ -453,6 +409,12 @@ class Uni6DRoIHeads(RoIHeads):
                 :class:`~uni6d_tv.models.Uni6D`.
             network_input (Tensor, optional): ``[B, C, H, W]`` the batched, normalised network
                 input the features were computed from; needed when ``rt_input_channels`` is set.
+            camera_points (Tensor, optional): ``[B, 3, H, W]`` the frames' camera points
+                ``(x, y, d)`` in metres at their original resolution (zero-padded to one size,
+                0 where depth is missing); needed at inference when :attr:`fits_poses`.
+            original_image_sizes (list[tuple[int, int]], optional): per image, the frame's
+                ``(H, W)`` before resizing, to map the boxes onto ``camera_points``; default
+                ``image_shapes``.
 
         Returns:
             tuple[list[dict[str, Tensor]], dict[str, Tensor]]: detections (empty in training)
@@ -487,15 +449,18 @@ class Uni6DRoIHeads(RoIHeads):
 
         mask_features = self.mask_roi_pool(features, rois.boxes, image_shapes)
         losses.update(self._forward_mask(mask_features, rois, targets, result))
-        losses.update(self._forward_pose(pose_pooled, rois, targets, result, network_input))
-        fits_pose = not self.training and (self.pose_source != "rt" or self.return_pose_candidates)
-        if self.training or self.return_obj_coords or (fits_pose and self._needs_abc()):
-            losses.update(self._forward_abc(mask_features, rois, targets, result, network_input))
-        if fits_pose:
-            self._forward_pose_fit(rois, result, network_input, mask_features.shape[-1])
-            if not self.return_obj_coords:
-                for r in result:
-                    r.pop("obj_coords", None)
+        if self.training:
+            losses.update(self._forward_pose(pose_pooled, rois, targets, network_input))
+            losses.update(self._forward_abc(mask_features, rois, targets, network_input))
+            return result, losses
+        rt = self._forward_pose(pose_pooled, rois, targets, network_input)
+        sources = POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)
+        needs_abc = any(source.needs_abc for source in required_sources(sources)) and self.fits_poses
+        coords = self._forward_abc(mask_features, rois, targets, network_input) if needs_abc or self.return_obj_coords else None
+        outputs = self._forward_pose_fit(rt, coords, rois, result, camera_points, image_shapes, original_image_sizes)
+        if self.return_obj_coords:
+            outputs["obj_coords"] = coords
+        _scatter_per_image(outputs, rois, result)
         return result, losses
 
     def _forward_box(
@@ -535,10 +500,10 @@ class Uni6DRoIHeads(RoIHeads):
         pooled: Tensor,
         rois: _RoIs,
         targets: Optional[List[Dict[str, Tensor]]],
-        result: List[Dict[str, Tensor]],
         network_input: Optional[Tensor],
-    ) -> Dict[str, Tensor]:
-        """The RT head on ``pooled``, ``[K, C, S, S]`` the box pooler's features of ``rois``."""
+    ):
+        """The RT head on ``pooled``, ``[K, C, S, S]`` the box pooler's features of ``rois``: its
+        loss in training, its ``(rotations, translations, quaternions)`` at inference."""
         labels = torch.cat(rois.labels)
         if self.rt_input_channels:
             geometry = _pool_input(network_input, self.rt_input_channels, rois.boxes, pooled.shape[-1], "the RT head")
@@ -562,113 +527,102 @@ class Uni6DRoIHeads(RoIHeads):
                 self.symmetric[labels],
             )
             return {"loss_rt": loss}
-        quaternions = torch.where(quaternions[:, :1] < 0, -quaternions, quaternions)
-        outputs = {
-            "rotations": rotations,
-            "translations": translations,
-            "quaternions": quaternions,
-            "rotations_rt": rotations,
-            "translations_rt": translations,
-            "pose_fallback": torch.zeros(labels.shape, dtype=torch.bool, device=labels.device),
-        }
-        _scatter_per_image(outputs, rois, result)
-        return {}
+        return rotations, translations, torch.where(quaternions[:, :1] < 0, -quaternions, quaternions)
 
-    def _needs_abc(self) -> bool:
-        return self.return_pose_candidates or self.pose_source in _ABC_SOURCES
-
-    def _camera_points(self, network_input: Optional[Tensor]) -> Tensor:
-        """``[B, 3, H, W]`` the camera points ``(x, y, d)`` (metres) of the batched network input."""
-        if network_input is None:
+    def _pose_inputs(
+        self,
+        rt: Tuple[Tensor, Tensor],
+        coords: Optional[Tensor],
+        rois: _RoIs,
+        result: List[Dict[str, Tensor]],
+        camera_points: Optional[Tensor],
+        image_shapes: List[Tuple[int, int]],
+        original_image_sizes: Optional[List[Tuple[int, int]]],
+    ) -> PoseInputs:
+        """What the pose sources read: the boxes and the abc head's grid mapped onto the frames'
+        full-resolution camera points, and the box-local mask probabilities."""
+        if camera_points is None:
             raise ValueError(
-                f"pose_source {self.pose_source!r} needs network_input, the [B, C, H, W] batched network input, "
-                "passed to the RoI heads (Uni6D.forward does)"
+                f"pose_source {self.pose_source!r} fits the pose to the frames' depth: pass camera_points, the "
+                "[B, 3, H, W] camera points (x, y, d) of the frames in metres, to the RoI heads (Uni6D.forward does)"
             )
-        channels = [network_input[:, c] * std + mean for c, mean, std in self.point_channels]
-        points = torch.stack(channels, dim=1)
-        # depth normalisation round-trips missing depth (0) to a few nanometres, not exactly 0
-        measured = points[:, 2:] > 1e-4
-        return points * measured
-
-    def _forward_pose_fit(
-        self, rois: _RoIs, result: List[Dict[str, Tensor]], network_input: Optional[Tensor], grid_size: int
-    ) -> None:
-        """Replace the RT head's poses by ``pose_source``'s (and add the candidates).
-
-        Every source works on the abc head's ``grid_size x grid_size`` RoI grid (the mask RoI
-        pool's, where the mask head's output has twice the resolution): the mask
-        probabilities are averaged onto it, and the camera points sampled at its cells.
-        """
-        sources = POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)
-        uses_icp = any(s not in ("rt", "abc") for s in sources)
-        if uses_icp and self.object_points is None:
-            raise ValueError(
-                f"pose sources {[s for s in sources if s not in ('rt', 'abc')]} refine the pose against the model "
-                "points: pass object_points=... to the model or its builder"
-            )
-        boxes, labels = torch.cat(rois.boxes), torch.cat(rois.labels)
+        sizes = original_image_sizes if original_image_sizes is not None else image_shapes
+        boxes = torch.cat([resize_boxes(b, shape, size) for b, shape, size in zip(rois.boxes, image_shapes, sizes)])
         image_index = torch.cat(
             [torch.full((b.shape[0],), i, dtype=torch.int64, device=b.device) for i, b in enumerate(rois.boxes)]
         )
-        mask_prob = F.adaptive_avg_pool2d(torch.cat([r["masks"] for r in result]), grid_size)[:, 0]
-        grid = sample_roi_grid(self._camera_points(network_input), image_index, boxes, grid_size)
-        observed = grid.flatten(2).transpose(1, 2)  # [K, M*M, 3]
-        normals = depth_normals(grid).flatten(2).transpose(1, 2) if uses_icp else None
-        weights = mask_prob.flatten(1) * (mask_prob.flatten(1) >= _MASK_THRESHOLD) * (observed[..., 2] > 0)
-        rt = (torch.cat([r["rotations_rt"] for r in result]), torch.cat([r["translations_rt"] for r in result]))
-        no_fallback = torch.zeros(labels.shape, dtype=torch.bool, device=labels.device)
-        candidates: Dict[str, Tuple[Tensor, Tensor, Tensor]] = {"rt": (*rt, no_fallback)}
-        model_points = self.object_points[labels] if uses_icp else None
-        if any(s in _ABC_SOURCES for s in sources):
-            coords = torch.cat([r["obj_coords"] for r in result]).flatten(2).transpose(1, 2)
-            fit = fit_rigid_irls(
-                coords, observed, weights, iterations=_IRLS_ITERATIONS, scale=_IRLS_SCALE_M, min_points=_MIN_FIT_CELLS
+        mask_probs = torch.cat([r["masks"] for r in result])[:, 0]
+        labels = torch.cat(rois.labels)
+        correspondences, grid_pixels = None, None
+        if coords is not None:
+            # the abc head's grid: the mask probabilities averaged onto it, the camera points at its cells
+            grid_size = coords.shape[-1]
+            grid = sample_roi_grid(camera_points, image_index, boxes, grid_size).flatten(2).transpose(1, 2)
+            grid_prob = F.adaptive_avg_pool2d(mask_probs[:, None], grid_size).flatten(1)
+            weights = grid_prob * (grid_prob >= MASK_THRESHOLD) * (grid[..., 2] > 0)
+            correspondences = Correspondences(coords.flatten(2).transpose(1, 2), grid, weights)
+            grid_pixels = roi_grid_pixels(boxes, grid_size, camera_points.shape[-2:])
+        return PoseInputs(
+            rt_rotations=rt[0],
+            rt_translations=rt[1],
+            camera_points=camera_points,
+            boxes=boxes,
+            image_index=image_index,
+            mask_probs=mask_probs,
+            model_points=None if self.object_points is None else self.object_points[labels],
+            correspondences=correspondences,
+            grid_pixels=grid_pixels,
+        )
+
+    def _forward_pose_fit(
+        self,
+        rt: Tuple[Tensor, Tensor, Tensor],
+        coords: Optional[Tensor],
+        rois: _RoIs,
+        result: List[Dict[str, Tensor]],
+        camera_points: Optional[Tensor],
+        image_shapes: List[Tuple[int, int]],
+        original_image_sizes: Optional[List[Tuple[int, int]]],
+    ) -> Dict[str, Tensor]:
+        """Every pose output, per RoI: ``pose_source``'s pose, the RT head's, and with
+        ``return_pose_candidates`` each source's."""
+        rotations, translations, quaternions = rt
+        outputs = {"rotations_rt": rotations, "translations_rt": translations}
+        if not self.fits_poses:
+            fallback = torch.zeros(rotations.shape[0], dtype=torch.bool, device=rotations.device)
+            outputs.update(rotations=rotations, translations=translations, quaternions=quaternions, pose_fallback=fallback)
+            return outputs
+        sources = POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)
+        if self.object_points is None and any(s.needs_model_points for s in required_sources(sources)):
+            raise ValueError(
+                f"pose sources {[s.name for s in required_sources(sources) if s.needs_model_points]} refine the pose "
+                "against the model points: pass object_points=... to the model or its builder"
             )
-            R = torch.where(fit.valid[:, None, None], fit.rotations, rt[0])
-            t = torch.where(fit.valid[:, None], fit.translations, rt[1])
-            candidates["abc"] = (R, t, ~fit.valid)
-        for start in ("rt", "abc"):
-            if f"{start}+icp" in sources or ("auto" in sources and start in candidates):
-                R, t, fallback = candidates[start]
-                refined = icp(
-                    model_points, observed, weights, R, t, normals=normals, iterations=_ICP_ITERATIONS,
-                    keep=_ICP_KEEP, min_points=_MIN_FIT_CELLS,
-                )  # fmt: skip
-                candidates[f"{start}+icp"] = (refined.rotations, refined.translations, fallback | ~refined.valid)
-        if "auto" in sources:
-            score = dict(obj_points=coords, correspondence_weight=_CORRESPONDENCE_WEIGHT, keep=_ICP_KEEP)
-            searched, searched_score = icp_search(
-                model_points, observed, weights, *candidates["abc"][:2], normals=normals,
-                coarse_iterations=_SEARCH_ITERATIONS, coarse_points=_SEARCH_POINTS, iterations=_ICP_ITERATIONS,
-                min_points=_MIN_FIT_CELLS, **score,
-            )  # fmt: skip
-            poses = [candidates[s][:2] for s in POSE_SOURCES if s in candidates]
-            scores = [pose_score(model_points, observed, weights, R, t, **score) for R, t in poses]
-            poses.append((searched.rotations, searched.translations))
-            scores.append(searched_score)
-            best = torch.stack(scores).argmin(dim=0)
-            rows = torch.arange(best.shape[0], device=best.device)
-            R, t = (torch.stack([pose[i] for pose in poses])[best, rows] for i in range(2))
-            # too few cells for any fit: every candidate is the RT pose, which is a fallback
-            candidates["auto"] = (R, t, (weights > 0).sum(dim=-1) < _MIN_FIT_CELLS)
-        outputs: Dict[str, Tensor] = {}
+        inputs = self._pose_inputs(rt[:2], coords, rois, result, camera_points, image_shapes, original_image_sizes)
+        estimates: Dict[str, PoseEstimate] = estimate_poses(sources, inputs)
         if self.return_pose_candidates:
             for source in POSE_SOURCES:
-                outputs.update(zip(pose_output_keys(source), candidates[source]))
-        R, t, fallback = candidates[self.pose_source]
+                outputs.update(zip(pose_output_keys(source), estimates[source]))
+        chosen = estimates[self.pose_source]
+        # the RT head's own quaternion where it is the pose, so that "rt" is the head's output bit for bit
+        chosen_quaternions = quaternions if self.pose_source == "rt" else rotation_matrix_to_quaternion(chosen.rotations)
         outputs.update(
-            rotations=R, translations=t, quaternions=rotation_matrix_to_quaternion(R), pose_fallback=fallback
+            rotations=chosen.rotations,
+            translations=chosen.translations,
+            quaternions=chosen_quaternions,
+            pose_fallback=chosen.fallback,
         )
-        _scatter_per_image(outputs, rois, result)
+        return outputs
 
     def _forward_abc(
         self,
         mask_features: Tensor,
         rois: _RoIs,
         targets: Optional[List[Dict[str, Tensor]]],
-        result: List[Dict[str, Tensor]],
         network_input: Optional[Tensor],
-    ) -> Dict[str, Tensor]:
+    ):
+        """The abc head: its loss in training, the ``[K, 3, M, M]`` coordinates of each RoI's
+        class at inference."""
         if self.training and self.abc_rois_per_image is not None:
             # an auxiliary loss: a random subset of the RoIs estimates it without bias, and the
             # head otherwise costs as much as a second mask head
@@ -682,8 +636,7 @@ class Uni6DRoIHeads(RoIHeads):
             gt_coords = [t["obj_coords"] for t in targets]
             gt_masks = [t["masks"] for t in targets]
             return {"loss_abc": loss_abc(coords, rois.boxes, gt_coords, gt_masks, rois.matched_idxs)}
-        _scatter_per_image({"obj_coords": coords}, rois, result)
-        return {}
+        return coords
 
     # --- checkpoints -------------------------------------------------------------------------
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):

@@ -23,7 +23,7 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHe
 from torchvision.models.detection.mask_rcnn import MaskRCNN, MaskRCNNHeads, MaskRCNNPredictor
 from torchvision.ops import FeaturePyramidNetwork, misc as misc_nn_ops
 
-from ..frame import FRAME_LAYOUT, ChannelConfig
+from ..frame import FRAME_LAYOUT, ChannelConfig, frame_points
 from .heads import ABCPredictor, RTPredictor
 from .position_conv import position_channel_indices, PositionCachedConv2d
 from .roi_heads import Uni6DRoIHeads
@@ -173,19 +173,15 @@ class Uni6D(MaskRCNN):
           object coordinates on each box's ``M x M`` RoI grid,
         - rotations_rt (``FloatTensor[N, 3, 3]``), translations_rt (``FloatTensor[N, 3]``):
           the RT head's own pose, whatever ``pose_source`` says,
-        - pose_fallback (``BoolTensor[N]``): True where ``pose_source`` had too few grid cells
-          with mask and depth and the pose is the RT head's,
+        - pose_fallback (``BoolTensor[N]``): True where ``pose_source`` could not fit and kept
+          the pose it started from,
         - with ``return_pose_candidates``, every pose source's rotations, translations and
           fallback flags, under ``uni6d_tv.models.pose_output_keys(source)``.
 
     ``pose_source`` picks the pose (also settable later, ``model.pose_source = "abc+icp"``):
-    ``"rt"`` the RT head alone, the paper's, with no post-processing; ``"abc"`` a robust rigid
-    fit of the abc head's object coordinates to the input's camera points on the same RoI
-    grid; ``"rt+icp"`` / ``"abc+icp"`` that pose refined by ICP against the depth inside the
-    predicted mask; ``"auto"`` per detection the best of those and of an ICP search from 24
-    quarter turns of the abc pose, by agreement with the depth and (a little) with the abc
-    head's object coordinates (:func:`~uni6d_tv.pose.pose_score`): it costs most, see BENCHMARKS.md.
-    Every source but ``"rt"`` needs the ``xy`` channels, and the ICP ones ``object_points``.
+    one of ``uni6d_tv.models.POSE_SOURCES``, described in :mod:`uni6d_tv.models.pose_sources`.
+    ``"rt"`` is the paper's RT head with no post-processing; the others fit and refine the
+    pose on the frame's own depth at full resolution and need ``object_points``.
 
     The channel config is saved in the state dict; loading a checkpoint saved with another
     config is refused.
@@ -209,11 +205,9 @@ class Uni6D(MaskRCNN):
         loss_weights (dict[str, float], optional): initial loss weights, keys of
             :meth:`set_loss_weights`; each defaults to 1.
         return_obj_coords (bool): also run the abc head at inference.
-        pose_source (str, optional): where inference poses come from (see above): ``"rt"``,
-            ``"abc"``, ``"rt+icp"``, ``"abc+icp"`` or ``"auto"``. None (default) is
-            ``"abc+icp"`` (``uni6d_tv.models.DEFAULT_POSE_SOURCE``, chosen by measurement, see
-            BENCHMARKS.md) where the model has the ``xy`` channels and ``object_points``, else
-            ``"rt"``; ``pose_source="rt"`` is the paper's path, with no post-processing.
+        pose_source (str, optional): where inference poses come from (see above). None
+            (default) is ``uni6d_tv.models.DEFAULT_POSE_SOURCE`` where the model has
+            ``object_points``, else ``"rt"``.
         return_pose_candidates (bool): also return every pose source's candidate, so that one
             pass scores them all.
         rt_head (nn.Module, optional): RT head shared layers, on ``[K, (C + G) * R * R]``: the
@@ -363,7 +357,6 @@ class Uni6D(MaskRCNN):
             abc_rois_per_image=abc_rois_per_image,
             pose_source=pose_source,
             return_pose_candidates=return_pose_candidates,
-            point_channels=_point_channels(channels),
         )
         self._loss_weights = dict.fromkeys(LOSS_WEIGHT_GROUPS, 1.0)
         self.set_loss_weights(**dict(loss_weights or {}))
@@ -469,9 +462,12 @@ class Uni6D(MaskRCNN):
             _check_degenerate_boxes(targets)
         features = self.backbone(batch.tensors)
         proposals, proposal_losses = self.rpn(batch, features, targets)
+        # the pose fits read the frames' own metres at their full resolution, not the resized input
+        camera_points = None if self.training or not self.roi_heads.fits_poses else _batched_camera_points(images)
         detections, detector_losses = self.roi_heads(
-            features, proposals, batch.image_sizes, targets, network_input=batch.tensors
-        )
+            features, proposals, batch.image_sizes, targets, network_input=batch.tensors,
+            camera_points=camera_points, original_image_sizes=original_image_sizes,
+        )  # fmt: skip
         if not self.training:
             return self.transform.postprocess(detections, batch.image_sizes, original_image_sizes)
         losses = {**detector_losses, **proposal_losses}
@@ -519,12 +515,14 @@ def _check_degenerate_boxes(targets: List[Dict[str, Tensor]]) -> None:
             )
 
 
-def _point_channels(channels: ChannelConfig) -> Optional[List[Tuple[int, float, float]]]:
-    """``(channel, mean, std)`` of the camera point's x, y and d in the network input, if it has them."""
-    if not channels.xy:
-        return None
-    names, mean, std = channels.names, channels.image_mean, channels.image_std
-    return [(names.index(n), mean[names.index(n)], std[names.index(n)]) for n in ("x", "y", "depth")]
+def _batched_camera_points(images: List[Tensor]) -> Tensor:
+    """``[B, 3, H, W]`` the frames' camera points ``(x, y, d)``, zero-padded to the largest frame."""
+    height = max(img.shape[-2] for img in images)
+    width = max(img.shape[-1] for img in images)
+    batch = images[0].new_zeros(len(images), 3, height, width)
+    for target, img in zip(batch, images):
+        target[:, : img.shape[-2], : img.shape[-1]].copy_(frame_points(img))
+    return batch
 
 
 def _as_channel_config(channels: Union[ChannelConfig, str, None]) -> ChannelConfig:
