@@ -58,3 +58,49 @@ def test_synth_bad_input(tmp_path, capsys, extra, message):
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out" / "train_synt").exists()
+
+
+def _synth(out, split, *extra):
+    argv = ["synth", "--out", str(out), "--num-images", "1", "--size", "48x36", "--workers", "1", "--split", split,
+            "--objects-per-image", "1", "1", "--no-progress", *extra]  # fmt: skip
+    return main(argv)
+
+
+def test_a_second_split_with_other_objects_keeps_the_first_loadable(tmp_path, capsys):
+    from uni6d_tv.datasets import BOPDataset
+
+    out = tmp_path / "data"
+    assert _synth(out, "train_a", "--obj-ids", "2") == 0
+    ply = (out / "models" / "obj_000002.ply").read_bytes()
+    assert _synth(out, "train_b", "--obj-ids", "5") == 0
+    assert sorted(json.loads((out / "models" / "models_info.json").read_text()), key=int) == ["2", "5"]
+    assert (out / "models" / "obj_000002.ply").read_bytes() == ply
+    for split, obj_id in (("train_a", 2), ("train_b", 5)):
+        dataset = BOPDataset(out, split)
+        assert int(dataset[0][1]["labels"][0]) == obj_id
+    # the same object again is the same model: accepted, the file untouched
+    assert _synth(out, "train_c", "--obj-ids", "2", "--texture", "gradient") == 0
+    assert (out / "models" / "obj_000002.ply").read_bytes() == ply
+    # --overwrite of one split keeps the other splits' models
+    assert _synth(out, "train_b", "--obj-ids", "5", "--overwrite") == 0
+    assert sorted(json.loads((out / "models" / "models_info.json").read_text()), key=int) == ["2", "5"]
+    assert int(BOPDataset(out, "train_a")[0][1]["labels"][0]) == 2
+
+
+def test_a_split_whose_object_differs_from_the_datasets_model_is_refused(tmp_path, capsys):
+    import dataclasses
+
+    import trimesh
+
+    from uni6d_tv.synth import generate_dataset
+    from uni6d_tv.synth.objects import default_objects
+
+    out = tmp_path / "data"
+    assert _synth(out, "train_a", "--obj-ids", "2") == 0
+    models = {p.name: p.read_bytes() for p in (out / "models").iterdir()}
+    (obj,) = [o for o in default_objects() if o.obj_id == 2]
+    other = dataclasses.replace(obj, mesh=trimesh.Trimesh(obj.mesh.vertices * 1.5, obj.mesh.faces, process=False))
+    with pytest.raises(ValueError, match=r"object 2 .* differs from the model .*obj_000002\.ply"):
+        generate_dataset(out, num_images=1, size=(48, 36), objects=[other], workers=1, split="train_b", progress=False)
+    assert {p.name: p.read_bytes() for p in (out / "models").iterdir()} == models  # nothing changed
+    assert not (out / "train_b").exists()

@@ -68,7 +68,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="also write depth_clean/ (noise-free depth, same depth_scale)")
     parser.add_argument("--save-obj-coords", action="store_true",
                         help="also write obj_coords/IIIIII.npz (object coordinates and annotation index per pixel)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing split and models folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing split, and models/ entries of "
+                        "these object ids that hold other geometry (other ids' models stay)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run)
     return parser

@@ -31,6 +31,8 @@ import cv2
 import numpy as np
 import trimesh
 
+from .._temporary_files import write_text_atomically
+from ..datasets.object_models import load_mesh, read_models_info
 from .compose import SyntheticImage
 from .objects import SynthObject
 
@@ -52,22 +54,55 @@ def _png(path: Path, image: np.ndarray, params) -> None:
         raise OSError(f"could not write {path}")
 
 
-def write_models(out_dir: Path, objects: Sequence[SynthObject]) -> Path:
+def write_models(out_dir: Path, objects: Sequence[SynthObject], *, replace: bool = False) -> Path:
     """Write ``models/obj_XXXXXX.ply`` (mm, vertex colours) and ``models/models_info.json``.
+
+    Models already in the folder are kept: other splits of the dataset may show them. An
+    object already there with the same geometry (vertices and faces) is left as it is; one
+    with other geometry is refused unless ``replace``. Every object is checked before any file
+    is written.
+
+    Args:
+        out_dir (Path): the dataset root.
+        objects (Sequence[SynthObject]): the objects to write.
+        replace (bool): replace the models of these ids when their geometry differs.
 
     Returns:
         Path: the models folder.
+
+    Raises:
+        ValueError: an object's id is in the folder with other geometry and ``replace`` is
+            False, or the folder's ``models_info.json`` is malformed.
     """
     models_dir = Path(out_dir) / "models"
-    models_dir.mkdir(parents=True, exist_ok=True)
-    info = {}
+    info_path = models_dir / "models_info.json"
+    info = {str(k): v for k, v in read_models_info(info_path).items()} if info_path.is_file() else {}
+    meshes = {}
     for obj in objects:
         faces = np.asarray(obj.mesh.faces)
         colors = obj.appearance.vertex_colors(faces, len(obj.mesh.vertices))
         mesh_mm = trimesh.Trimesh(obj.mesh.vertices * 1000.0, faces, vertex_colors=colors, process=False)
-        mesh_mm.export(models_dir / f"obj_{obj.obj_id:06d}.ply")
+        path = models_dir / f"obj_{obj.obj_id:06d}.ply"
+        if str(obj.obj_id) in info and path.is_file():
+            existing = load_mesh(path)
+            same = existing.faces.shape == faces.shape and bool((existing.faces == faces).all())
+            same = same and np.allclose(existing.vertices, mesh_mm.vertices, rtol=0.0, atol=1e-3)
+            if same:
+                continue
+            if not replace:
+                raise ValueError(
+                    f"object {obj.obj_id} ({obj.name}) differs from the model {path} already in the dataset, "
+                    "which other splits may show: write into another --out, choose other --obj-ids, or pass "
+                    "--overwrite to replace it"
+                )
+        meshes[path] = mesh_mm
         info[str(obj.obj_id)] = obj.models_info()
-    (models_dir / "models_info.json").write_text(json.dumps(info, indent=2))
+    models_dir.mkdir(parents=True, exist_ok=True)
+    for path, mesh_mm in meshes.items():
+        mesh_mm.export(path)
+    write_text_atomically(
+        info_path, json.dumps(dict(sorted(info.items(), key=lambda item: int(item[0]))), indent=2), what="models_info.json"
+    )
     return models_dir
 
 

@@ -96,7 +96,9 @@ def generate_dataset(
         save_clean_depth (bool): also write noise-free depth to ``depth_clean/`` (the objects'
             part can always be re-rendered from the poses, as ``BOPDataset`` does).
         save_obj_coords (bool): also write per-pixel object coordinates to ``obj_coords/``.
-        overwrite (bool): replace an existing split and models folder.
+        overwrite (bool): replace an existing split, and the models of ``objects`` where the
+            dataset's ``models/`` holds other geometry under their ids (see
+            :func:`~uni6d_tv.synth.bop_writer.write_models`; the models of other ids stay).
         progress (bool): show a tqdm progress bar on stderr.
 
     Returns:
@@ -104,7 +106,8 @@ def generate_dataset(
 
     Raises:
         ValueError: for a non-positive ``num_images``, ``images_per_scene`` or ``workers``, a
-            bad ``size`` or ``split``, or objects with repeated ids.
+            bad ``size`` or ``split``, objects with repeated ids, or (without ``overwrite``) an
+            object whose id ``models/`` already holds with other geometry.
         FileExistsError: if the split folder already holds files and ``overwrite`` is False.
     """
     width, height = _check_size(size)
@@ -120,12 +123,9 @@ def generate_dataset(
 
     out_dir = Path(out_dir)
     split_dir = out_dir / split
-    if split_dir.exists() and any(split_dir.iterdir()):
-        if not overwrite:
-            raise FileExistsError(f"{split_dir} already holds data; choose another --out or pass overwrite (--overwrite)")
-        shutil.rmtree(split_dir)
-        shutil.rmtree(out_dir / "models", ignore_errors=True)
-    split_dir.mkdir(parents=True, exist_ok=True)
+    occupied = split_dir.exists() and any(split_dir.iterdir())
+    if occupied and not overwrite:
+        raise FileExistsError(f"{split_dir} already holds data; choose another --out or pass overwrite (--overwrite)")
 
     writer_options = dict(
         split_dir=split_dir,
@@ -134,9 +134,13 @@ def generate_dataset(
         save_obj_coords=save_obj_coords,
     )
     init_args = (objects, (width, height), seed, scene_config, depth_noise, writer_options)
-    # built here first so that bad objects fail before any worker starts
+    # built here first so that bad objects fail before any worker starts or any file changes
     _init_worker(*init_args)
-    write_models(out_dir, objects)
+    # merged into the models other splits may show, and checked against them, before the split goes
+    write_models(out_dir, objects, replace=overwrite)
+    if occupied:
+        shutil.rmtree(split_dir)
+    split_dir.mkdir(parents=True, exist_ok=True)
     write_camera(out_dir, default_intrinsics(width, height, scene_config.focal), width, height)
     _write_info(out_dir, objects, num_images, (width, height), seed, scene_config, depth_noise, split)
 
