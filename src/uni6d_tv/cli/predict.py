@@ -84,12 +84,36 @@ def _inputs(args: argparse.Namespace):
         for path in (rgb, depth):
             if not Path(path).is_file():
                 raise FileNotFoundError(f"image {path} does not exist")
+    names = _image_names(args.rgb)
+    _refuse_writing_over_inputs(args, names)
     # read (and so check) every image before anything is written
     frames = [
         (name, read_rgbd(rgb, depth, K, depth_scale=args.depth_scale), K)
-        for name, rgb, depth in zip(_image_names(args.rgb), args.rgb, args.depth)
+        for name, rgb, depth in zip(names, args.rgb, args.depth)
     ]
     return frames, len(frames)
+
+
+def _refuse_writing_over_inputs(args: argparse.Namespace, names) -> None:
+    """Refuse a run whose predictions file or an overlay would be one of its input files."""
+    import os
+    from pathlib import Path
+
+    out = Path(args.out)
+    outputs = {"the predictions file": out / f"predictions.{args.format}"}
+    if args.overlay != "none":
+        outputs.update({f"the overlay of image {name}": out / "overlays" / f"{name}.png" for name in names})
+    inputs = [("--checkpoint", args.checkpoint), ("--K", args.K)]
+    inputs += [("--rgb", path) for path in args.rgb] + [("--depth", path) for path in args.depth]
+    for option, path in inputs:
+        if not Path(path).is_file():
+            continue
+        for what, output in outputs.items():
+            if output.resolve() == Path(path).resolve() or (output.exists() and os.path.samefile(output, path)):
+                raise ValueError(
+                    f"{what} would be written over the input {option} {path}: choose another --out, or move the "
+                    "input out of it"
+                )
 
 
 def _image_names(paths) -> list:
