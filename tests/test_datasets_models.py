@@ -87,22 +87,24 @@ def test_object_points_stacked_by_label():
 
 
 def test_bop_symmetry_flags_and_millimetres(tmp_path):
-    meshes = {1: trimesh.creation.box(extents=(40.0, 30.0, 20.0)), 2: trimesh.creation.cylinder(radius=15.0, height=50.0)}
+    # the box's centre sits 2.5 mm along x, so its half-turn about z moves points by 5 mm in x
+    box = trimesh.creation.box(extents=(40.0, 30.0, 20.0), transform=trimesh.transformations.translation_matrix((2.5, 0, 0)))
+    meshes = {1: box, 2: trimesh.creation.cylinder(radius=15.0, height=50.0)}
     info = {}
     for obj_id, mesh in meshes.items():
         mesh.export(tmp_path / f"obj_{obj_id:06d}.ply")
         info[str(obj_id)] = {"diameter": _brute_force_diameter(mesh.vertices)}
-    info["1"]["symmetries_discrete"] = [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 5.0, 0, 0, 0, 1]]
+    info["1"]["symmetries_discrete"] = [[-1, 0, 0, 5.0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]
     info["2"]["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 10.0]}]
     info["3"] = {"diameter": 10.0}
     (tmp_path / "models_info.json").write_text(json.dumps(info))
     models = load_bop_models(tmp_path, obj_ids=[1, 2], num_points=32)
     assert models.symmetric_ids == (1, 2)
     assert models[1].diameter == pytest.approx(_brute_force_diameter(meshes[1].vertices) / 1000)
-    assert models[1].symmetries_discrete.shape == (1, 4, 4) and models[1].symmetries_discrete[0, 2, 3] == pytest.approx(0.005)
+    assert models[1].symmetries_discrete.shape == (1, 4, 4) and models[1].symmetries_discrete[0, 0, 3] == pytest.approx(0.005)
     assert models[2].symmetries_continuous == (((0.0, 0.0, 1.0), (0.0, 0.0, 0.01)),)
     assert np.abs(models[1].mesh.extents - [0.04, 0.03, 0.02]).max() < 1e-9
-    assert models[1].points.abs().max() <= 0.02 + 1e-6
+    assert models[1].points.abs().max() <= 0.0225 + 1e-6
     with pytest.raises(FileNotFoundError, match=r"obj_000003\.ply"):
         load_bop_models(tmp_path)
     info.pop("3")

@@ -23,7 +23,9 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "ROTATION_TOLERANCE",
     "check_intrinsics",
+    "rotation_error",
     "pixel_grid",
     "backproject",
     "project",
@@ -64,6 +66,32 @@ def check_intrinsics(K: Tensor) -> Tensor:
     if not torch.allclose(K[..., 2, :], last_row.expand_as(K[..., 2, :])):
         raise ValueError(f"K's last row must be [0, 0, 1], got {K[..., 2, :].tolist()}")
     return K
+
+
+#: Largest :func:`rotation_error` of a matrix taken for a rotation: a rotation read from a
+#: file holds about 6-8 significant digits, a matrix that is not a rotation is off by far more.
+ROTATION_TOLERANCE = 1e-3
+
+
+def rotation_error(R: Tensor) -> Tensor:
+    """How far matrices are from rotations: the larger of ``max |R R^T - I|`` and ``|det R - 1|``.
+
+    A reflection (``det R = -1``) is off by 2, a scaled rotation by its scale's square minus 1;
+    a matrix with a NaN or an infinity gives NaN, which no tolerance accepts.
+
+    Args:
+        R (Tensor): ``[..., 3, 3]`` matrices.
+
+    Returns:
+        Tensor: ``[...]`` float64 errors, 0 for an exact rotation.
+    """
+    if R.ndim < 2 or R.shape[-2:] != (3, 3):
+        raise ValueError(f"rotations must be [..., 3, 3], got shape {tuple(R.shape)}")
+    R = R.to(torch.float64)
+    identity = torch.eye(3, dtype=R.dtype, device=R.device)
+    orthonormal = (R @ R.transpose(-1, -2) - identity).abs().amax(dim=(-1, -2))
+    error = torch.maximum(orthonormal, (torch.linalg.det(R) - 1.0).abs())
+    return torch.where(torch.isfinite(R).all(dim=-1).all(dim=-1), error, torch.full_like(error, math.nan))
 
 
 def pixel_grid(

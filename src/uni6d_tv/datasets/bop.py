@@ -29,10 +29,10 @@ from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Seque
 import numpy as np
 import torch.utils.data
 
-from ..geometry import check_intrinsics
+from ..geometry import ROTATION_TOLERANCE, check_intrinsics, rotation_error
 from .bad_frames import BadFrameSkipper
 from .classes import DatasetClasses
-from .files import int_keyed, read_image, read_image_size, read_json
+from .files import int_keyed, json_int, read_image, read_image_size, read_json
 from .object_coords import ObjectCoordinateRenderer
 from .object_models import ObjectModelSet, load_bop_models
 from .targets import build_sample, check_depth_units
@@ -42,8 +42,6 @@ __all__ = ["BOPDataset", "read_bop_test_targets"]
 _MM = 0.001
 _MASK_TYPES = ("mask_visib", "mask")
 _RGB_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif")
-# a rotation read from JSON holds about 6-8 significant digits; a wrong matrix is off by far more
-_ROTATION_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -77,11 +75,11 @@ def _numbers(value: Any, count: int, where: str, key: str) -> np.ndarray:
 
 def _rotation(value: Any, where: str) -> np.ndarray:
     R = _numbers(value, 9, where, "cam_R_m2c").reshape(3, 3)
-    error = max(float(np.abs(R @ R.T - np.eye(3)).max()), abs(float(np.linalg.det(R)) - 1.0))
-    if error > _ROTATION_TOLERANCE:
+    error = float(rotation_error(torch.from_numpy(R)))
+    if not error <= ROTATION_TOLERANCE:
         raise ValueError(
             f"malformed {where}: 'cam_R_m2c' must be a rotation (orthonormal, determinant +1, within "
-            f"{_ROTATION_TOLERANCE:g}), got {R.tolist()} (R R^T - I or det R - 1 is off by {error:.3g})"
+            f"{ROTATION_TOLERANCE:g}), got {R.tolist()} (R R^T - I or det R - 1 is off by {error:.3g})"
         )
     return R
 
@@ -108,7 +106,8 @@ def read_bop_test_targets(path: Union[str, Path]) -> List[Tuple[int, int]]:
     pairs = set()
     for n, entry in enumerate(entries):
         try:
-            pairs.add((int(entry["scene_id"]), int(entry["im_id"])))
+            where = f"entry {n} of BOP test targets file {path}"
+            pairs.add((json_int(entry["scene_id"], where, "scene_id"), json_int(entry["im_id"], where, "im_id")))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(
                 f"malformed entry {n} of BOP test targets file {path}: needs integer scene_id and im_id, got {entry!r}"
@@ -231,7 +230,15 @@ class BOPDataset(torch.utils.data.Dataset):
 
     # --- index ------------------------------------------------------------------------------
     def _index(self, split_dir: Path, scenes: Optional[set], pairs: Optional[set]) -> List[_Image]:
-        scene_dirs = sorted((p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+        scene_dirs = sorted(
+            (p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: (int(p.name), p.name)
+        )
+        for first, second in zip(scene_dirs, scene_dirs[1:]):
+            if int(first.name) == int(second.name):
+                raise ValueError(
+                    f"malformed BOP split {split_dir}: the folders {first.name} and {second.name} are both scene "
+                    f"{int(first.name)} (BOP names scene folders with 6 digits, e.g. {int(first.name):06d})"
+                )
         if scenes is not None:
             missing = sorted(scenes - {int(p.name) for p in scene_dirs})
             if missing:
@@ -293,10 +300,7 @@ class BOPDataset(torch.utils.data.Dataset):
             where = f"{gt_path} image {im_id} instance {gt_index}"
             if not isinstance(entry, dict) or "obj_id" not in entry:
                 raise ValueError(f"malformed {where}: expected an object with obj_id, cam_R_m2c, cam_t_m2c")
-            try:
-                obj_id = int(entry["obj_id"])
-            except (TypeError, ValueError):
-                raise ValueError(f"malformed {where}: obj_id must be an integer, got {entry['obj_id']!r}") from None
+            obj_id = json_int(entry["obj_id"], where, "obj_id")
             if obj_id not in self.models:
                 raise ValueError(
                     f"{where} has obj_id {obj_id}, which is missing from {self.models_info_path} "

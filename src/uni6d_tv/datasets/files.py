@@ -14,7 +14,7 @@ from typing import Any, Dict, Tuple
 import cv2
 import numpy as np
 
-__all__ = ["read_json", "int_keyed", "read_image", "read_image_size", "require_file", "path_inside"]
+__all__ = ["read_json", "int_keyed", "json_int", "read_image", "read_image_size", "require_file", "path_inside"]
 
 
 def require_file(path: Path, what: str) -> Path:
@@ -68,10 +68,29 @@ def int_keyed(data: Any, where: str, key: str) -> Dict[int, Any]:
     """
     if not isinstance(data, dict):
         raise ValueError(f"malformed {where}: expected an object keyed by {key}")
-    try:
-        return {int(k): v for k, v in data.items()}
-    except ValueError as exc:
-        raise ValueError(f"malformed {where}: keys must be integer {key}s ({exc})") from exc
+    keyed: Dict[int, Any] = {}
+    spelled: Dict[int, str] = {}
+    for k, v in data.items():
+        try:
+            number = int(k)
+        except ValueError as exc:
+            raise ValueError(f"malformed {where}: keys must be integer {key}s ({exc})") from exc
+        if number in keyed:
+            raise ValueError(f"malformed {where}: the keys {spelled[number]!r} and {k!r} are both {key} {number}")
+        keyed[number], spelled[number] = v, k
+    return keyed
+
+
+def json_int(value: Any, where: str, what: str) -> int:
+    """``value``, a number read from JSON, as an int: an integer, or a float with no fraction.
+
+    Raises:
+        ValueError: naming ``where`` and ``what``, for a bool (JSON ``true`` is not 1), a
+            fractional or non-finite number, a string or anything else.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
+        raise ValueError(f"malformed {where}: {what} must be an integer, got {value!r}")
+    return int(value)
 
 
 def read_image(path: Path, what: str, *, color: bool = False) -> np.ndarray:

@@ -27,6 +27,7 @@ import trimesh
 from scipy.spatial import ConvexHull, QhullError
 from torch import Tensor
 
+from ..geometry import ROTATION_TOLERANCE, rotation_error
 from .files import int_keyed, read_json, require_file
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
     "YCBV_CLASSES",
     "YCBV_SYMMETRIC_IDS",
     "BOP_YCBV_SYMMETRIC_IDS",
+    "BOP_SYMMETRY_CENTROID_TOLERANCE",
     "point_set_diameter",
     "sample_surface_points",
     "load_mesh",
@@ -56,6 +58,10 @@ YCBV_CLASSES: Tuple[str, ...] = (
 #: extra-large clamp, foam brick.
 YCBV_SYMMETRIC_IDS: Tuple[int, ...] = (13, 16, 19, 20, 21)
 
+#: Farthest a ``models_info.json`` symmetry may move the model's surface centroid (a discrete
+#: symmetry) or pass from it (a continuous symmetry's axis), a fraction of the diameter: a
+#: symmetry maps the surface onto itself, and an approximate one of a scanned model still nearly.
+BOP_SYMMETRY_CENTROID_TOLERANCE = 0.05
 #: BOP's ycbv list of symmetric objects adds the master chef can, the mug and the marker.
 BOP_YCBV_SYMMETRIC_IDS: Tuple[int, ...] = (1, 13, 14, 16, 18, 19, 20, 21)
 
@@ -330,7 +336,65 @@ def _bop_symmetries(info: Mapping, info_path: Path, obj_id: int):
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"malformed symmetries of object {obj_id} in {info_path}: {exc}") from exc
     discrete[:, :3, 3] *= _MM
-    return torch.as_tensor(discrete, dtype=torch.float32), continuous
+    return discrete, continuous
+
+
+def _surface_centroid(mesh: trimesh.Trimesh) -> np.ndarray:
+    """The centroid of the mesh's surface (its triangles' centres weighted by their areas)."""
+    area = np.asarray(mesh.area_faces, dtype=np.float64)
+    centres = np.asarray(mesh.triangles_center, dtype=np.float64)
+    return (area[:, None] * centres).sum(axis=0) / max(float(area.sum()), np.finfo(np.float64).tiny)
+
+
+def _check_symmetries(
+    discrete: np.ndarray, continuous: Sequence, mesh: trimesh.Trimesh, diameter: float, info_path: Path, obj_id: int
+) -> None:
+    """Refuse ``models_info.json`` symmetries that cannot be symmetries of the mesh.
+
+    A symmetry maps the surface onto itself, and so keeps the surface's centroid: a discrete
+    one must be a proper rigid motion (a rotation, bottom row ``0 0 0 1``) that moves the
+    centroid by at most ``BOP_SYMMETRY_CENTROID_TOLERANCE`` diameters, a continuous one's axis
+    must pass that close to the centroid. Entries that break this (a NaN, a reflection, a
+    translation that shifts the object) would score wrong poses as right.
+    """
+    where = f"object {obj_id} in {info_path}"
+    limit = BOP_SYMMETRY_CENTROID_TOLERANCE * diameter
+    centroid = _surface_centroid(mesh)
+    for n, matrix in enumerate(discrete):
+        if not np.isfinite(matrix).all():
+            raise ValueError(f"malformed symmetries_discrete {n} of {where}: not finite, got {matrix.tolist()}")
+        if np.abs(matrix[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-6:
+            raise ValueError(
+                f"malformed symmetries_discrete {n} of {where}: the last row must be 0 0 0 1, got {matrix[3].tolist()}"
+            )
+        error = float(rotation_error(torch.from_numpy(matrix[:3, :3])))
+        if not error <= ROTATION_TOLERANCE:
+            raise ValueError(
+                f"malformed symmetries_discrete {n} of {where}: its 3x3 part must be a rotation (R R^T = I and "
+                f"det R = +1 within {ROTATION_TOLERANCE:g}), got {matrix[:3, :3].tolist()} (off by {error:.3g})"
+            )
+        shift = float(np.linalg.norm(matrix[:3, :3] @ centroid + matrix[:3, 3] - centroid))
+        if shift > limit:
+            raise ValueError(
+                f"malformed symmetries_discrete {n} of {where}: it moves the model's surface centroid by "
+                f"{shift / _MM:.4g} mm, more than {BOP_SYMMETRY_CENTROID_TOLERANCE:g} of the diameter "
+                f"({limit / _MM:.4g} mm); a symmetry maps the model onto itself (translations are mm)"
+            )
+    for n, (axis, offset) in enumerate(continuous):
+        axis, offset = np.asarray(axis, dtype=np.float64), np.asarray(offset, dtype=np.float64)
+        if axis.shape != (3,) or offset.shape != (3,) or not (np.isfinite(axis).all() and np.isfinite(offset).all()):
+            raise ValueError(f"malformed symmetries_continuous {n} of {where}: needs a finite axis [3] and offset [3]")
+        if not np.linalg.norm(axis) > 0:
+            raise ValueError(f"malformed symmetries_continuous {n} of {where}: the axis is zero")
+        axis = axis / np.linalg.norm(axis)
+        away = centroid - offset
+        distance = float(np.linalg.norm(away - (away @ axis) * axis))
+        if distance > limit:
+            raise ValueError(
+                f"malformed symmetries_continuous {n} of {where}: its axis passes {distance / _MM:.4g} mm from the "
+                f"model's surface centroid, more than {BOP_SYMMETRY_CENTROID_TOLERANCE:g} of the diameter "
+                f"({limit / _MM:.4g} mm); a symmetry axis runs through the model (offsets are mm)"
+            )
 
 
 def _check_mesh_scale(mesh: trimesh.Trimesh, diameter: float, mesh_path: Path, info_path: Path, obj_id: int) -> None:
@@ -401,6 +465,7 @@ def load_bop_models(
         mesh_path = models_dir / f"obj_{obj_id:06d}.ply"
         mesh = load_mesh(mesh_path, scale=_MM)
         _check_mesh_scale(mesh, diameter, mesh_path, info_path, obj_id)
+        _check_symmetries(discrete, continuous, mesh, diameter, info_path, obj_id)
         base = ObjectModel.from_mesh(obj_id, mesh, name=names.get(obj_id), num_points=num_points, diameter=diameter, seed=seed)
         models.append(
             ObjectModel(
@@ -411,7 +476,7 @@ def load_bop_models(
                 diameter=diameter,
                 symmetric=len(discrete) > 0 or len(continuous) > 0,
                 mesh=mesh,
-                symmetries_discrete=discrete,
+                symmetries_discrete=torch.as_tensor(discrete, dtype=torch.float32),
                 symmetries_continuous=continuous,
             )
         )

@@ -527,7 +527,7 @@ def read_bop_target_counts(path: Union[str, Path]) -> Dict[Tuple[int, int], Dict
         ValueError: on an entry without integer ``scene_id``, ``im_id``, ``obj_id`` and
             ``inst_count`` (BOP 2024's image-only lists have no ``inst_count``).
     """
-    from ..datasets.files import read_json
+    from ..datasets.files import json_int, read_json
 
     path = Path(path)
     entries = read_json(path, "BOP test targets file")
@@ -536,8 +536,10 @@ def read_bop_target_counts(path: Union[str, Path]) -> Dict[Tuple[int, int], Dict
     counts: Dict[Tuple[int, int], Dict[int, int]] = {}
     for n, entry in enumerate(entries):
         try:
-            key = (int(entry["scene_id"]), int(entry["im_id"]))
-            counts.setdefault(key, {})[int(entry["obj_id"])] = int(entry["inst_count"])
+            scene_id, im_id, obj_id, inst_count = (
+                json_int(entry[key], f"entry {n} of {path}", key) for key in ("scene_id", "im_id", "obj_id", "inst_count")
+            )
+            counts.setdefault((scene_id, im_id), {})[obj_id] = inst_count
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(
                 f"entry {n} of {path} needs integer scene_id, im_id, obj_id and inst_count (a BOP 2019 "

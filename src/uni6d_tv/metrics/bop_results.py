@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from .._temporary_files import write_text_atomically
+from ..geometry import ROTATION_TOLERANCE, rotation_error
 
 __all__ = [
     "BOP_RESULTS_HEADER",
@@ -84,7 +85,8 @@ class BopResult:
         im_id (int): image id within the scene.
         obj_id (int): BOP object id.
         score (float): confidence.
-        R (Tensor): ``[3, 3]`` float64 rotation, object to camera.
+        R (Tensor): ``[3, 3]`` float64 rotation, object to camera (checked: orthonormal with
+            det +1 within :data:`uni6d_tv.geometry.ROTATION_TOLERANCE`).
         t (Tensor): ``[3]`` float64 translation, **metres**.
         time (float): the image's run time in seconds, ``-1`` if unknown.
     """
@@ -109,6 +111,12 @@ class BopResult:
             raise ValueError(f"R must be [3, 3] and t [3] (metres), got {tuple(R.shape)} and {tuple(t.shape)}")
         if not (torch.isfinite(R).all() and torch.isfinite(t).all()):
             raise ValueError(f"R and t must be finite, got R={R.tolist()}, t={t.tolist()}")
+        error = float(rotation_error(R))
+        if not error <= ROTATION_TOLERANCE:
+            raise ValueError(
+                f"R must be a rotation (R R^T = I and det R = +1 within {ROTATION_TOLERANCE:g}), got {R.tolist()} "
+                f"(off by {error:.3g})"
+            )
         score, time = float(self.score), float(self.time)
         if not math.isfinite(score):
             raise ValueError(f"score must be finite, got {self.score!r}")

@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from ..frame import FRAME_LAYOUT, ChannelConfig
+from ..geometry import ROTATION_TOLERANCE
 
 __all__ = [
     "MAX_TRANSLATION_M",
@@ -31,8 +32,6 @@ __all__ = [
 MAX_TRANSLATION_M = 20.0
 # model points (and object coordinates) this far from the model origin are almost surely millimetres
 MAX_MODEL_EXTENT_M = 10.0
-# largest entry of |R R^T - I| a rotation target may have
-ROTATION_TOLERANCE = 1e-3
 # [low, high] of each frame channel (FRAME_LAYOUT order): wide bounds that catch garbage and
 # wrong units, not tight ones. RGB is [0, 1] from encode_rgbd but augmentations (random
 # erasing with value="random") may draw normal noise; depth is metres; u, v are pixels of the
