@@ -7,9 +7,9 @@ an exit status or None) with ``parser.set_defaults(func=...)``. A command regist
 listed in ``COMMAND_MODULES``; modules import their heavy dependencies inside ``func`` so that
 ``uni6d --help`` stays fast.
 
-Errors a user can fix (``ValueError``, ``FileNotFoundError``, ``FileExistsError``,
-``ImportError``) end the command with exit status 2 and a one-line message. Faults of the run
-end it with a one-line message too: Ctrl-C (``KeyboardInterrupt``) with status 130, an
+Errors a user can fix (``ValueError``, ``TypeError``, ``FileNotFoundError``,
+``FileExistsError``, ``IsADirectoryError``, ``ImportError``) end the command with exit status 2
+and a one-line message. Faults of the run end it with a one-line message too: Ctrl-C (``KeyboardInterrupt``) with status 130, an
 ``OSError`` such as a full disk (its errno name and the path) and a diverging loss
 (``FloatingPointError``) with status 1. A command may set ``resume_hint`` (called with the
 parsed arguments and the argument list, returning a sentence or None) to say how to continue
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import errno
 import importlib
+import re
 import sys
 from typing import Optional, Sequence
 
@@ -63,13 +64,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         status = args.func(args)
     except KeyboardInterrupt:
         parser.exit(130, f"{prefix}: interrupted{_hint(args, argv)}\n")
-    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as exc:
-        parser.exit(2, f"{prefix}: error: {exc}\n")
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, IsADirectoryError, ImportError) as exc:
+        parser.exit(2, f"{prefix}: error: {_one_line(str(exc))}\n")
     except OSError as exc:
-        parser.exit(1, f"{prefix}: error: {_describe_os_error(exc)}{_hint(args, argv)}\n")
+        parser.exit(1, f"{prefix}: error: {_one_line(_describe_os_error(exc))}{_hint(args, argv)}\n")
     except FloatingPointError as exc:
-        parser.exit(1, f"{prefix}: error: {exc}\n")
+        parser.exit(1, f"{prefix}: error: {_one_line(str(exc))}\n")
     return 0 if status is None else int(status)
+
+
+def _one_line(text: str) -> str:
+    """``text`` with its line breaks (and the indents after them) turned into single spaces."""
+    return re.sub(r"\s*\n\s*", " ", text.strip())
 
 
 def _describe_os_error(exc: OSError) -> str:

@@ -154,7 +154,8 @@ def open_dataset(
 
     path = Path(root).expanduser()
     if not path.is_dir():
-        raise FileNotFoundError(f"{what} folder {path} does not exist")
+        state = "is a file, not a folder" if path.exists() else "does not exist"
+        raise FileNotFoundError(f"{what} folder {path} {state}")
     if dataset_format == "bop":
         dataset = BOPDataset(
             path, split, models_dir=models_dir, label_map=label_map, targets_file=targets_file,
@@ -188,7 +189,8 @@ def choose_split(root: str, dataset_format: str, *, command: str) -> str:
     """
     path = Path(root).expanduser()
     if not path.is_dir():
-        raise FileNotFoundError(f"dataset folder {path} does not exist")
+        state = "is a file, not a folder" if path.exists() else "does not exist"
+        raise FileNotFoundError(f"dataset folder {path} {state}")
     if dataset_format == "ycbv":
         splits = sorted(p.stem for p in (path / "image_sets").glob("*.txt") if p.stem != "classes")
     else:

@@ -64,6 +64,7 @@ def _inputs(args: argparse.Namespace):
     from pathlib import Path
 
     from .common import choose_split, open_dataset
+    from ..datasets.files import describe_missing
     from ..engine.predict import parse_intrinsics, read_rgbd
 
     if (args.rgb is None) == (args.data is None):
@@ -81,9 +82,9 @@ def _inputs(args: argparse.Namespace):
         raise ValueError("--rgb images need their intrinsics: --K fx,fy,cx,cy or --K camera.json")
     K = parse_intrinsics(args.K)
     for rgb, depth in zip(args.rgb, args.depth):
-        for path in (rgb, depth):
+        for path, what in ((rgb, "--rgb image"), (depth, "--depth image")):
             if not Path(path).is_file():
-                raise FileNotFoundError(f"image {path} does not exist")
+                raise FileNotFoundError(describe_missing(path, what))
     names = _image_names(args.rgb)
     _refuse_writing_over_inputs(args, names)
     # read (and so check) every image before anything is written

@@ -226,7 +226,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         depth_path = self._file(index, "-depth.png")
         meta = _read_meta(meta_path)
         rgb = read_image(self._file(index, "-color.png"), "YCB-Video colour image", color=True)
-        raw_depth = read_image(depth_path, "YCB-Video depth image")
+        raw_depth = read_image(depth_path, "YCB-Video depth image", depth=True)
         label = read_image(self._file(index, "-label.png"), "YCB-Video label image")
         if raw_depth.shape != rgb.shape[:2] or label.shape != rgb.shape[:2]:
             raise ValueError(

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import io
 import os
 import random
 import tempfile
@@ -53,6 +54,7 @@ __all__ = [
     "load_model",
     "load_state",
     "check_writable_dir",
+    "check_weights",
     "rng_state",
     "set_rng_state",
 ]
@@ -172,6 +174,8 @@ def model_spec_for(
     Returns:
         ModelSpec: ``arch`` with the kwargs.
     """
+    if num_model_points is not None:  # before sampling that many points per class
+        _check_range("num_model_points", num_model_points)
     classes = dataset.classes
     symmetric = classes.symmetric if symmetric_classes is None else symmetric_classes
     spec_kwargs: Dict[str, Any] = {
@@ -407,6 +411,25 @@ def check_writable_dir(path: PathLike, *, what: str = "output folder") -> Path:
     return path
 
 
+class _WriteErrorRecorder:
+    """A binary file for ``torch.save`` that keeps the first ``OSError`` its writes raise."""
+
+    def __init__(self, file: io.BufferedWriter):
+        self.file = file
+        self.error: Optional[OSError] = None
+
+    def write(self, data) -> int:
+        try:
+            return self.file.write(data)
+        except OSError as exc:
+            if self.error is None:
+                self.error = exc
+            raise
+
+    def flush(self) -> None:
+        self.file.flush()
+
+
 def save_checkpoint(state: Mapping[str, Any], path: PathLike) -> Path:
     """Write ``state`` to ``path`` atomically.
 
@@ -427,17 +450,23 @@ def save_checkpoint(state: Mapping[str, Any], path: PathLike) -> Path:
     """
     path = Path(path)
     fd, tmp_name = mkstemp_like_open(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    writer = _WriteErrorRecorder(os.fdopen(fd, "wb"))
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(dict(state), f)
-            f.flush()
-            os.fsync(f.fileno())
+        with writer.file:
+            torch.save(dict(state), writer)
+            writer.file.flush()
+            os.fsync(writer.file.fileno())
         os.replace(tmp_name, path)
     except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp_name)
-        if isinstance(exc, OSError) and exc.filename is None:  # e.g. a full disk: name the checkpoint
-            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        # torch's zip writer turns a failed write into RuntimeError("unexpected pos"): raise
+        # the write's own OSError (e.g. ENOSPC, a full disk) instead
+        error = writer.error if writer.error is not None else exc
+        if isinstance(error, OSError) and error.filename is None:  # name the checkpoint
+            raise OSError(error.errno, error.strerror or str(error), str(path)) from error
+        if error is not exc:
+            raise error from None
         raise
     with contextlib.suppress(OSError):  # make the rename itself durable where the OS allows
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -455,9 +484,11 @@ def load_checkpoint(path: PathLike, *, map_location: Union[str, torch.device, No
         FileNotFoundError: if ``path`` does not exist.
         ValueError: if the file is not a uni6d_tv checkpoint (e.g. a bare ``state_dict``).
     """
+    from ..datasets.files import describe_missing
+
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise FileNotFoundError(describe_missing(path, "checkpoint"))
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - re-raised naming the file
@@ -469,7 +500,36 @@ def load_checkpoint(path: PathLike, *, map_location: Union[str, torch.device, No
             f"model_spec and model; found {keys}). Checkpoints are written by `uni6d train` or "
             "uni6d_tv.engine.fit."
         )
+    for key in ("metadata", "model_spec"):
+        if ckpt.get(key) is not None and not isinstance(ckpt[key], dict):
+            raise ValueError(f"{path} holds a {key} that is not a dict ({type(ckpt[key]).__name__}): it is damaged")
+    if not isinstance(ckpt.get("model"), dict):
+        raise ValueError(f"{path} holds no state dict under 'model' ({type(ckpt.get('model')).__name__}): it is damaged")
     return ckpt
+
+
+def check_weights(state_dict: Mapping[str, Any], *, source: str) -> None:
+    """Refuse weights a model would compute garbage with: NaN or infinite values (a run that
+    diverged), and model points (``roi_heads.object_points``) that are empty or in millimetres.
+
+    Raises:
+        ValueError: naming ``source`` and the tensor.
+    """
+    from ..models.validation import check_object_points
+
+    for name, value in state_dict.items():
+        if isinstance(value, Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise ValueError(
+                f"{source} holds weights that are not finite ({name} has NaN or inf): the run that wrote it diverged"
+            )
+    points = state_dict.get("roi_heads.object_points")
+    if isinstance(points, Tensor):
+        if points.ndim != 3 or points.shape[1] == 0 or points.shape[2] != 3:
+            raise ValueError(
+                f"{source} holds model points roi_heads.object_points of shape {tuple(points.shape)}: expected "
+                "[num_classes, P, 3] with P >= 1"
+            )
+        check_object_points(points, where=f"the model points (roi_heads.object_points) of {source}")
 
 
 def load_model(
@@ -520,6 +580,7 @@ def load_model(
         check_model_kwargs(spec.arch, spec.kwargs)
     except (TypeError, ValueError) as exc:
         raise type(exc)(f"{source} holds a model_spec that cannot be built: {exc}") from exc
+    check_weights(ckpt["model"], source=source)
     model = _rebuild_for_weights(spec, ckpt["model"])
     load_state(model, ckpt["model"], source=source, arch=spec.arch)
     return model.eval(), spec, ckpt

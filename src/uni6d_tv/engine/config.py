@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
+import numbers
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Union
@@ -11,6 +14,13 @@ __all__ = ["TrainConfig", "OPTIMIZERS"]
 
 #: The optimisers :class:`TrainConfig` can name.
 OPTIMIZERS = ("sgd", "adamw")
+
+
+def _check_finite_number(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"TrainConfig.{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"TrainConfig.{name} must be finite, got {value!r}")
 
 
 @dataclass
@@ -110,7 +120,26 @@ class TrainConfig:
 
     def __post_init__(self):
         for name in ("lr_milestones", "rt_weights", "rt_weight_milestones"):
-            setattr(self, name, tuple(float(x) for x in getattr(self, name)))
+            values = getattr(self, name)
+            if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
+                raise TypeError(f"TrainConfig.{name} must be a list of numbers, got {values!r}")
+            values = tuple(values)
+            for value in values:
+                _check_finite_number(name, value)
+            setattr(self, name, tuple(float(x) for x in values))
+        for name in ("lr", "momentum", "weight_decay", "warmup_epochs", "warmup_factor", "lr_gamma", "grad_clip_norm"):
+            if not (name == "grad_clip_norm" and self.grad_clip_norm is None):
+                _check_finite_number(name, getattr(self, name))
+        for name in ("seed", "aspect_ratio_group_factor"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"TrainConfig.{name} must be an integer, got {value!r}")
+        for name in ("amp", "progress", "find_unused_parameters"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"TrainConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        for name in ("optimizer", "device"):
+            if not isinstance(getattr(self, name), str):
+                raise TypeError(f"TrainConfig.{name} must be a string, got {getattr(self, name)!r}")
         positive_ints = ("epochs", "batch_size", "schedule_epochs", "log_every_iters")
         for name in positive_ints:
             value = getattr(self, name)
@@ -156,6 +185,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
+        if not isinstance(d, dict):
+            raise TypeError(f"a TrainConfig is read from an object of its fields, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -168,8 +199,21 @@ class TrainConfig:
 
     @classmethod
     def load(cls, path: Union[str, Path]) -> "TrainConfig":
-        """Read a config written by :meth:`save`."""
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a config written by :meth:`save`.
+
+        Raises:
+            FileNotFoundError: no such file.
+            ValueError, TypeError: not JSON, or fields :class:`TrainConfig` refuses; the message
+                names the file.
+        """
+        from ..datasets.files import read_json
+
+        try:
+            return cls.from_dict(read_json(Path(path), "training config"))
+        except (TypeError, ValueError) as exc:
+            if str(path) in str(exc):
+                raise
+            raise type(exc)(f"training config {path}: {exc}") from exc
 
     def recipe_differences(self, other: "TrainConfig") -> List[str]:
         """The fields (other than run controls) whose values differ, as ``"name: a != b"``."""

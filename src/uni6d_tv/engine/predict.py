@@ -19,6 +19,7 @@ import torch
 from torch import Tensor, nn
 
 from .._temporary_files import write_text_atomically
+from ..datasets.files import describe_missing, read_image, read_json
 from ..frame import encode_rgbd
 from ..geometry import check_intrinsics, rotation_matrix_to_quaternion
 from ..tv_tensors import RGBDFrame
@@ -55,12 +56,8 @@ def parse_intrinsics(value: Union[str, os.PathLike, Sequence[float], Tensor]) ->
     if isinstance(value, os.PathLike) or (isinstance(value, str) and "," not in value):
         path = Path(value)
         if not path.is_file():
-            raise FileNotFoundError(f"intrinsics file {path} does not exist (or pass K as fx,fy,cx,cy)")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"intrinsics file {path} is not valid JSON: {exc}") from exc
-        return _intrinsics_from_json(data, str(path))
+            raise FileNotFoundError(f"{describe_missing(path, 'intrinsics file')} (or pass K as fx,fy,cx,cy)")
+        return _intrinsics_from_json(read_json(path, "intrinsics file"), str(path))
     if isinstance(value, str):
         try:
             numbers = [float(x) for x in value.split(",")]
@@ -121,32 +118,19 @@ def read_rgbd(
 
     Raises:
         FileNotFoundError: a missing image.
-        ValueError: an unreadable image, a depth image with colour channels, sizes that differ,
-            or depth in an implausible unit.
+        ValueError: an unreadable image, one of more than
+            :data:`~uni6d_tv.datasets.files.MAX_IMAGE_PIXELS` pixels (checked in its header,
+            before decoding), a colour image that is not 8-bit, a depth image with colour
+            channels or 8-bit pixels, sizes that differ, or depth in an implausible unit.
     """
-    import cv2
-
     rgb_path, depth_path = Path(rgb_path), Path(depth_path)
-    for path, what in ((rgb_path, "colour image"), (depth_path, "depth image")):
-        if not path.is_file():
-            raise FileNotFoundError(f"{what} {path} does not exist")
-    bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
-    depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-    if bgr is None:
-        raise ValueError(f"cannot read the colour image {rgb_path}")
-    if depth is None:
-        raise ValueError(f"cannot read the depth image {depth_path}")
-    if depth.ndim != 2:
-        raise ValueError(
-            f"depth image {depth_path} has {depth.shape[2]} channels: expected a single-channel depth image "
-            "(e.g. a 16-bit PNG), not a colour image"
-        )
+    rgb = read_image(rgb_path, "colour image", color=True)
+    depth = read_image(depth_path, "depth image", depth=True)
     if depth.dtype not in (np.float32, np.float64) and depth_scale is None:
         raise ValueError(
             f"depth image {depth_path} has integer pixels ({depth.dtype}): pass the depth scale in metres per "
             "unit (0.001 for millimetre PNGs, 0.0001 for YCB-Video)"
         )
-    rgb = np.ascontiguousarray(bgr[:, :, ::-1])
     try:
         raw = depth.astype(np.float64) if depth_scale is not None else depth
         return encode_rgbd(rgb, raw, K, depth_scale=depth_scale)

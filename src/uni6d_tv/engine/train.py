@@ -20,7 +20,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, List, Mapping, Optional, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Union
 
 import torch
 import torch.distributed as dist
@@ -105,7 +105,7 @@ def _resolve_device(config: TrainConfig) -> torch.device:
         return torch.device("cpu")
     device = torch.device(config.device)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"TrainConfig.device={config.device!r} but CUDA is not available; use 'cpu' or 'auto'")
+        raise ValueError(f"TrainConfig.device={config.device!r} but CUDA is not available; use 'cpu' or 'auto'")
     if device.type == "cuda" and device.index is None:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
     return device
@@ -161,7 +161,8 @@ def train_one_epoch(
         distributed (DistributedContext, optional): averages the logged losses over processes.
 
     Returns:
-        dict[str, float]: mean of each loss over the iterations run, and ``"iterations"``.
+        dict[str, float]: mean of each loss over the iterations run, ``"iterations"`` and
+        ``"instances"`` (the object instances of this process's targets).
 
     Raises:
         FloatingPointError: if the loss is not finite (on every process at once).
@@ -171,7 +172,7 @@ def train_one_epoch(
     use_amp = scaler is not None and scaler.is_enabled()
     total = start_iter + len(data_loader) if hasattr(data_loader, "__len__") else None
     sums: Dict[str, float] = {}
-    done = 0
+    done = instances = 0
     bar = tqdm(total=total, initial=start_iter, desc=description, disable=not progress, dynamic_ncols=True)
     try:
         for iteration, (images, targets) in enumerate(data_loader, start=start_iter + 1):
@@ -202,6 +203,7 @@ def train_one_epoch(
             if lr_scheduler is not None:
                 lr_scheduler.step()
             done += 1
+            instances += sum(len(target["labels"]) for target in targets)
             for k, v in logged.items():
                 sums[k] = sums.get(k, 0.0) + v
             bar.update(1)
@@ -212,6 +214,7 @@ def train_one_epoch(
         bar.close()
     means = {k: v / max(done, 1) for k, v in sums.items()}
     means["iterations"] = done
+    means["instances"] = instances
     return means
 
 
@@ -321,7 +324,8 @@ def fit(
         FitResult: the last checkpoint, progress counters and the per-epoch history.
 
     Raises:
-        ValueError: an empty dataset, a resume checkpoint of another recipe or architecture.
+        ValueError: an empty dataset, a resume checkpoint of another recipe or architecture, a
+            CUDA device where CUDA is not available, or an epoch whose targets hold no object.
         FileNotFoundError: ``resume`` without a checkpoint to resume from.
         PermissionError, NotADirectoryError: an output folder that cannot be written.
         FileExistsError: another run is writing into ``out_dir`` (its lock file,
@@ -463,7 +467,22 @@ class _Trainer:
         )
 
     def write_checkpoint(self, epoch: int, iteration: int) -> None:
-        """Save the state after ``iteration`` of ``epoch`` (an epoch's last: the next epoch's start)."""
+        """Save the state after ``iteration`` of ``epoch`` (an epoch's last: the next epoch's start).
+
+        Raises:
+            FloatingPointError: the weights are no longer finite (a step with a finite loss can
+                still overflow them); nothing is written, so the checkpoint keeps the last good state.
+        """
+        broken = next(
+            (name for name, value in self.base_model.state_dict().items()
+             if value.is_floating_point() and not bool(torch.isfinite(value).all())),
+            None,
+        )  # fmt: skip
+        if broken is not None:
+            raise FloatingPointError(
+                f"the weights are not finite after step {self.global_step} ({broken} holds NaN or inf): training "
+                "diverged. Lower the learning rate or check the targets"
+            )
         self.saved_step = self.global_step
         if iteration == self.iters_per_epoch:
             epoch, iteration = epoch + 1, 0
@@ -510,7 +529,7 @@ class _Trainer:
         Raises:
             FloatingPointError: a non-finite loss, saying which checkpoint holds the last good state.
         """
-        try:
+        with self.divergence_names_the_last_good_state():
             return train_one_epoch(
                 self.model,
                 self.optimizer,
@@ -525,6 +544,19 @@ class _Trainer:
                 description=f"epoch {epoch + 1}/{self.config.epochs}",
                 distributed=self.ctx,
             )
+
+    def count_over_processes(self, count: int) -> int:
+        """The sum of ``count`` over the processes of the run (every process must call it)."""
+        total = torch.tensor(float(count), device=self.device)
+        if self.ctx.distributed:
+            dist.all_reduce(total)
+        return int(total.item())
+
+    @contextlib.contextmanager
+    def divergence_names_the_last_good_state(self) -> Iterator[None]:
+        """Add to a ``FloatingPointError`` which checkpoint, if any, holds the last good state."""
+        try:
+            yield
         except FloatingPointError as exc:
             state = (
                 f"{self.ckpt_path} holds the state after step {self.saved_step}"
@@ -554,8 +586,14 @@ class _Trainer:
             if skip + means["iterations"] < self.iters_per_epoch:
                 stopped_early = True
                 break
+            if not skip and not self.count_over_processes(means["instances"]):
+                raise ValueError(
+                    f"the training data holds no object instances: every target of epoch {epoch + 1} is empty "
+                    "(check the split, its annotations, the label map and the visibility thresholds)"
+                )
             epochs_done = epoch + 1
-            self.write_checkpoint(epoch, self.iters_per_epoch)
+            with self.divergence_names_the_last_good_state():
+                self.write_checkpoint(epoch, self.iters_per_epoch)
             record = {"type": "epoch", "epoch": epoch, "step": self.global_step, "rt_weight": rt_weight,
                       "lr": self.lr_scheduler.get_last_lr()[0], "time_s": time.perf_counter() - started,
                       **{k: v / self.iters_per_epoch for k, v in self.epoch_sums.items()}}  # fmt: skip

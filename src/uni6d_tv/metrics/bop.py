@@ -511,7 +511,7 @@ class BopImage:
         else:
             from ..datasets.files import read_image
 
-            depth = read_image(Path(self.depth), "BOP depth image").astype(np.float64) * self.depth_scale
+            depth = read_image(Path(self.depth), "BOP depth image", depth=True).astype(np.float64) * self.depth_scale
         if depth.shape != (self.height, self.width):
             raise ValueError(
                 f"the depth of scene {self.scene_id} image {self.im_id} is {depth.shape}, expected {(self.height, self.width)}"

@@ -216,10 +216,15 @@ def read_bop_results(path: Union[str, os.PathLike]) -> List[BopResult]:
         FileNotFoundError: if the file does not exist.
         ValueError: on a wrong header or a malformed line (its number is named).
     """
+    from ..datasets.files import describe_missing
+
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"BOP results file {path} does not exist")
-    lines = path.read_text().splitlines()
+        raise FileNotFoundError(describe_missing(path, "BOP results file"))
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is not a BOP results CSV: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     if not lines or lines[0].strip() != BOP_RESULTS_HEADER:
         raise ValueError(f"{path} is not a BOP results CSV: the header must be {BOP_RESULTS_HEADER!r}")
     results = []

@@ -93,6 +93,8 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         Returns:
             tuple[Tensor, dict[str, Tensor] or None]: the resized input and target.
         """
+        if not _is_tracing():
+            self.check_resizable(image.shape[-2:])
         if target is not None and "obj_coords" in target:
             coords = target["obj_coords"]
             if (
@@ -119,6 +121,26 @@ class Uni6DTransform(GeneralizedRCNNTransform):
             # the same nearest sampling as torchvision's masks, so each coordinate stays on its mask
             target["obj_coords"] = F.interpolate(target["obj_coords"][None], size=size, mode="nearest")[0]
         return torch.cat((rgb, values)), target
+
+    def check_resizable(self, size: Sequence[int]) -> None:
+        """Refuse a frame ``(H, W)`` that torchvision's resize would shrink to no pixel a side.
+
+        The resize scales by ``min(min_size / shorter side, max_size / longer side)``; a frame
+        much longer than it is wide (e.g. 2x2000 under ``max_size`` 128) loses its shorter side.
+
+        Raises:
+            ValueError: naming the frame's size, the side it would get and the sizes allowed.
+        """
+        if self.fixed_size is not None:
+            return
+        short, long = float(min(size)), float(max(size))
+        scale = min(float(min(self.min_size)) / short, float(self.max_size) / long)
+        if int(short * scale) < 1:
+            raise ValueError(
+                f"a frame of {size[0]}x{size[1]} pixels (H x W) would be resized to {short * scale:.3g} pixels across "
+                f"(scale {scale:.3g}, max_size {self.max_size}): its shorter side must be at least "
+                f"{long / self.max_size:.4g} pixels, 1 / max_size of its longer side"
+            )
 
     def batch_images(self, images: List[Tensor], size_divisible: int = 32) -> Tensor:
         """torchvision's zero-padded batch; one image whose sides are multiples of ``size_divisible``
