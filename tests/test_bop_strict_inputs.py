@@ -118,3 +118,22 @@ def test_two_folders_or_keys_of_one_scene_or_image_are_refused(bop_root, tmp_pat
         BOPDataset(root, "test")
     with pytest.raises(ValueError, match="the keys '0' and '000' are both image id 0"):
         int_keyed({"0": [], "000": []}, "scene_gt.json", "image id")
+
+
+def test_the_dataset_loader_checks_each_images_header_size(bop_root, tmp_path):
+    from test_cli_hostile_inputs import _png_header
+
+    root = _copy(bop_root, tmp_path)
+    _png_header(root / "test" / "000000" / "rgb" / "000000.png", 7000, 7000)
+    dataset = BOPDataset(root, "test")
+    with pytest.raises(ValueError, match=r"rgb/000000\.png: its header claims 7000x7000 pixels"):
+        dataset[0]
+
+
+def test_symmetry_transforms_refuse_nan():
+    from uni6d_tv.metrics.bop import symmetry_transforms
+
+    matrix = torch.eye(4)[None].clone()
+    matrix[0, 0, 3] = math.nan
+    with pytest.raises(ValueError, match="symmetries_discrete must be finite"):
+        symmetry_transforms(matrix)

@@ -159,6 +159,8 @@ def symmetry_transforms(
     if not (isinstance(max_sym_disc_step, (int, float)) and 0 < max_sym_disc_step <= math.pi):
         raise ValueError(f"max_sym_disc_step must be in (0, pi], got {max_sym_disc_step!r}")
     discrete = torch.as_tensor(np.asarray(symmetries_discrete, dtype=np.float64)).reshape(-1, 4, 4)
+    if not torch.isfinite(discrete).all():
+        raise ValueError("symmetries_discrete must be finite [D, 4, 4] transformations: they hold NaN or inf")
     R_discrete = torch.cat((torch.eye(3, dtype=torch.float64)[None], discrete[:, :3, :3]))
     t_discrete = torch.cat((torch.zeros(1, 3, dtype=torch.float64), discrete[:, :3, 3]))
     if not len(symmetries_continuous):
