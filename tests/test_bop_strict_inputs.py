@@ -47,7 +47,8 @@ def eggbox(tmp_path):
 
 
 def _write_info(folder, info):
-    (folder / "models_info.json").write_text(json.dumps({"10": info}))
+    # "OVERFLOW" stands for 1e400, which Python's JSON parser reads as inf (no NaN or Infinity needed)
+    (folder / "models_info.json").write_text(json.dumps({"10": info}).replace('"OVERFLOW"', "1e400"))
     return folder
 
 
@@ -60,7 +61,7 @@ def _with_symmetry(info, index, value):
 @pytest.mark.parametrize(
     "change, message",
     [
-        (lambda info: _with_symmetry(info, 0, math.nan), "not finite"),
+        (lambda info: _with_symmetry(info, 0, "OVERFLOW"), "not finite"),
         # a 50 mm shift along x: poses 50 mm off would match through it
         (lambda info: _with_symmetry(info, 3, info["symmetries_discrete"][0][3] + 50.0), "moves the model's surface"),
         # a reflection and a scaled matrix are no rotations
@@ -68,14 +69,22 @@ def _with_symmetry(info, index, value):
         (lambda info: {**info, "symmetries_discrete": [[2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 1]]}, "a rotation"),
         (lambda info: _with_symmetry(info, 12, 5.0), "last row must be 0 0 0 1"),
         (lambda info: {**info, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [60.0, 0, 0]}]}, "axis passes"),
-        (lambda info: {**info, "symmetries_continuous": [{"axis": [0, math.nan, 1], "offset": [0, 0, 0]}]}, "finite axis"),
+        (lambda info: {**info, "symmetries_continuous": [{"axis": [0, "OVERFLOW", 1], "offset": [0, 0, 0]}]}, "finite axis"),
     ],
 )
 def test_models_info_symmetries_that_are_no_symmetries_are_refused(eggbox, change, message):
+    """A NaN written as NaN is refused by the JSON reader already (see test_cli_hostile_inputs)."""
     folder, info = eggbox
     with pytest.raises(ValueError, match=message) as excinfo:
         load_bop_models(_write_info(folder, change(info)), num_points=16)
     assert "object 10" in str(excinfo.value) and "models_info.json" in str(excinfo.value)
+
+
+def test_a_nan_in_models_info_is_refused(eggbox):
+    folder, info = eggbox
+    (folder / "models_info.json").write_text(json.dumps({"10": _with_symmetry(info, 0, math.nan)}))
+    with pytest.raises(ValueError, match=r"models_info\.json .*: NaN is not a JSON number"):
+        load_bop_models(folder, num_points=16)
 
 
 def test_a_results_rotation_that_is_no_rotation_is_refused(tmp_path):

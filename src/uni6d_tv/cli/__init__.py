@@ -9,9 +9,10 @@ listed in ``COMMAND_MODULES``; modules import their heavy dependencies inside ``
 
 Errors a user can fix (``ValueError``, ``TypeError``, ``FileNotFoundError``,
 ``FileExistsError``, ``IsADirectoryError``, ``ImportError``) end the command with exit status 2
-and a one-line message. Faults of the run end it with a one-line message too: Ctrl-C (``KeyboardInterrupt``) with status 130, an
-``OSError`` such as a full disk (its errno name and the path) and a diverging loss
-(``FloatingPointError``) with status 1. A command may set ``resume_hint`` (called with the
+and a one-line message (a message of several lines is folded into one). Faults of the run end
+it with a one-line message too: Ctrl-C (``KeyboardInterrupt``) with status 130, an ``OSError``
+such as a full disk (its errno name and the path) and a diverging loss (``FloatingPointError``)
+with status 1. A command may set ``resume_hint`` (called with the
 parsed arguments and the argument list, returning a sentence or None) to say how to continue
 after such a fault. Anything else is a bug and keeps its traceback.
 """

@@ -367,7 +367,8 @@ class BOPDataset(torch.utils.data.Dataset):
         image = self.images[index]
         rgb = read_image(self._rgb_path(image), "BOP colour image", color=True)
         depth_path = image.scene_dir / "depth" / f"{image.im_id:06d}.png"
-        depth = read_image(depth_path, "BOP depth image", depth=True).astype(np.float32) * np.float32(image.depth_scale * _MM)
+        depth = read_image(depth_path, "BOP depth image", depth=True).astype(np.float32)
+        depth *= np.float32(image.depth_scale * _MM)
         if not (depth > 0).any():
             raise ValueError(
                 f"BOP depth image {depth_path} (scene {image.scene_id} image {image.im_id}) has no depth: every "

@@ -504,7 +504,8 @@ def load_checkpoint(path: PathLike, *, map_location: Union[str, torch.device, No
         if ckpt.get(key) is not None and not isinstance(ckpt[key], dict):
             raise ValueError(f"{path} holds a {key} that is not a dict ({type(ckpt[key]).__name__}): it is damaged")
     if not isinstance(ckpt.get("model"), dict):
-        raise ValueError(f"{path} holds no state dict under 'model' ({type(ckpt.get('model')).__name__}): it is damaged")
+        found = type(ckpt.get("model")).__name__
+        raise ValueError(f"{path} holds no state dict under 'model' (found {found}): it is damaged")
     return ckpt
 
 

@@ -162,7 +162,8 @@ def train_one_epoch(
 
     Returns:
         dict[str, float]: mean of each loss over the iterations run, ``"iterations"`` and
-        ``"instances"`` (the object instances of this process's targets).
+        ``"instances"`` (the object instances, ``labels``, of this process's targets; None
+        when no target has ``labels``).
 
     Raises:
         FloatingPointError: if the loss is not finite (on every process at once).
@@ -172,7 +173,7 @@ def train_one_epoch(
     use_amp = scaler is not None and scaler.is_enabled()
     total = start_iter + len(data_loader) if hasattr(data_loader, "__len__") else None
     sums: Dict[str, float] = {}
-    done = instances = 0
+    done, instances = 0, None
     bar = tqdm(total=total, initial=start_iter, desc=description, disable=not progress, dynamic_ncols=True)
     try:
         for iteration, (images, targets) in enumerate(data_loader, start=start_iter + 1):
@@ -203,7 +204,9 @@ def train_one_epoch(
             if lr_scheduler is not None:
                 lr_scheduler.step()
             done += 1
-            instances += sum(len(target["labels"]) for target in targets)
+            labelled = [target["labels"] for target in targets if isinstance(target, Mapping) and "labels" in target]
+            if labelled:
+                instances = (instances or 0) + sum(len(labels) for labels in labelled)
             for k, v in logged.items():
                 sums[k] = sums.get(k, 0.0) + v
             bar.update(1)
@@ -586,7 +589,7 @@ class _Trainer:
             if skip + means["iterations"] < self.iters_per_epoch:
                 stopped_early = True
                 break
-            if not skip and not self.count_over_processes(means["instances"]):
+            if not skip and means["instances"] is not None and not self.count_over_processes(means["instances"]):
                 raise ValueError(
                     f"the training data holds no object instances: every target of epoch {epoch + 1} is empty "
                     "(check the split, its annotations, the label map and the visibility thresholds)"

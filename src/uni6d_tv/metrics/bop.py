@@ -538,8 +538,9 @@ def read_bop_target_counts(path: Union[str, Path]) -> Dict[Tuple[int, int], Dict
     counts: Dict[Tuple[int, int], Dict[int, int]] = {}
     for n, entry in enumerate(entries):
         try:
+            where = f"entry {n} of {path}"
             scene_id, im_id, obj_id, inst_count = (
-                json_int(entry[key], f"entry {n} of {path}", key) for key in ("scene_id", "im_id", "obj_id", "inst_count")
+                json_int(entry[key], where, key) for key in ("scene_id", "im_id", "obj_id", "inst_count")
             )
             counts.setdefault((scene_id, im_id), {})[obj_id] = inst_count
         except (KeyError, TypeError, ValueError) as exc:

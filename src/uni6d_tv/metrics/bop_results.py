@@ -224,7 +224,9 @@ def read_bop_results(path: Union[str, os.PathLike]) -> List[BopResult]:
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path} is not a BOP results CSV: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        raise ValueError(
+            f"{path} is not a BOP results CSV: not UTF-8 text ({exc.reason} at byte {exc.start})"
+        ) from None
     if not lines or lines[0].strip() != BOP_RESULTS_HEADER:
         raise ValueError(f"{path} is not a BOP results CSV: the header must be {BOP_RESULTS_HEADER!r}")
     results = []

@@ -85,7 +85,8 @@ def write_models(out_dir: Path, objects: Sequence[SynthObject], *, replace: bool
         path = models_dir / f"obj_{obj.obj_id:06d}.ply"
         if str(obj.obj_id) in info and path.is_file():
             existing = load_mesh(path)
-            same = existing.faces.shape == faces.shape and bool((existing.faces == faces).all())
+            same = existing.faces.shape == faces.shape and existing.vertices.shape == mesh_mm.vertices.shape
+            same = same and bool((existing.faces == faces).all())
             same = same and np.allclose(existing.vertices, mesh_mm.vertices, rtol=0.0, atol=1e-3)
             if same:
                 continue
@@ -100,9 +101,8 @@ def write_models(out_dir: Path, objects: Sequence[SynthObject], *, replace: bool
     models_dir.mkdir(parents=True, exist_ok=True)
     for path, mesh_mm in meshes.items():
         mesh_mm.export(path)
-    write_text_atomically(
-        info_path, json.dumps(dict(sorted(info.items(), key=lambda item: int(item[0]))), indent=2), what="models_info.json"
-    )
+    merged = dict(sorted(info.items(), key=lambda item: int(item[0])))
+    write_text_atomically(info_path, json.dumps(merged, indent=2), what="models_info.json")
     return models_dir
 
 
