@@ -346,6 +346,14 @@ def test_an_image_claiming_too_many_pixels_is_refused_before_decoding(tmp_path, 
         read_rgbd(large, depth, K, depth_scale=0.001)
 
 
+def test_a_background_image_claiming_too_many_pixels_is_refused(scene, tmp_path):
+    from uni6d_tv import transforms as T
+
+    huge = _png_header(tmp_path / "huge.png", 7000, 7000)
+    with pytest.raises(ValueError, match=r"background image .*huge\.png: its header claims 7000x7000"):
+        T.RandomBackground([huge], p=1)(scene.frame, scene.target)
+
+
 # --- item 14: JSON and arguments ------------------------------------------------------------------
 
 

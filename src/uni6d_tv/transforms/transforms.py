@@ -16,7 +16,6 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-import cv2
 import torch
 from torch import Tensor
 from torchvision import tv_tensors
@@ -145,10 +144,9 @@ def _background_sources(backgrounds: Union[None, str, Path, Sequence[BackgroundS
 
 
 def _read_rgb(path: Union[str, Path]) -> Tensor:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"could not read background image {path} (expected an image file OpenCV can decode)")
-    return torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).permute(2, 0, 1)
+    from ..datasets.files import read_image  # imported here: the datasets import the transforms
+
+    return torch.from_numpy(read_image(Path(path), "background image", color=True)).permute(2, 0, 1)
 
 
 class RandomBackground(v2.Transform):
