@@ -26,9 +26,8 @@ from typing import Collection, Dict, List, Optional, Sequence, Tuple
 import cv2
 import numpy as np
 import trimesh
-from PIL import Image
 
-from ..datasets.files import path_inside
+from ..datasets.files import path_inside, read_image_size
 from ..datasets.object_models import YCBV_CLASSES, YCBV_SYMMETRIC_IDS, load_mesh, point_set_diameter, read_models_info
 from .shading import Appearance
 from .symmetry import bop_continuous, bop_discrete, find_symmetries
@@ -289,8 +288,7 @@ def _obj_texture_file(path: Path) -> Optional[Path]:
 def _read_texture(image_path: Path, texture_size: int) -> Optional[np.ndarray]:
     """Decode a texture with the strongest decode-time reduction (1/2, 1/4 or 1/8, which JPEG
     decodes cheaply) that keeps at least ``texture_size`` pixels a side, then fit it."""
-    with Image.open(image_path) as image:
-        side = max(image.size)
+    side = max(read_image_size(image_path, "texture image"))  # refuses a header claiming a huge image
     flags = cv2.IMREAD_COLOR
     for factor, reduced in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
         if side // factor >= texture_size:
