@@ -36,6 +36,11 @@ def test_predict_refuses_to_write_an_overlay_over_its_input(synth_data, tmp_path
     argv[argv.index("80,80,40,32")] = str(K)
     _fails(argv, capsys, "the predictions file would be written over the input --K")
     assert _snapshot(tmp_path) == before
+    # and over the checkpoint, when predicting on a dataset
+    moved = checkpoint.rename(out / "predictions.json")
+    _fails(["predict", "--checkpoint", str(moved), "--data", str(synth_data), "--split", "train_synt", "--out",
+            str(out), "--device", "cpu", "--no-progress"], capsys, "would be written over the input --checkpoint")  # fmt: skip
+    assert moved.is_file()
 
 
 def _exits(argv, capsys, code, *expected):

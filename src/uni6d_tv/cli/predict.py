@@ -75,6 +75,7 @@ def _inputs(args: argparse.Namespace):
         count = len(dataset) if args.max_images is None else min(args.max_images, len(dataset))
         keys = getattr(dataset, "image_keys", None)
         names = [f"{keys[n][0]:06d}_{keys[n][1]:06d}" if keys else f"{n:06d}" for n in range(count)]
+        _refuse_writing_over_inputs(args, names)
         return ((names[n], dataset[n][0], None) for n in range(count)), count
     if args.depth is None or len(args.depth) != len(args.rgb):
         raise ValueError(f"--depth needs one image per --rgb image ({len(args.rgb)}), got {len(args.depth or [])}")
@@ -105,9 +106,9 @@ def _refuse_writing_over_inputs(args: argparse.Namespace, names) -> None:
     if args.overlay != "none":
         outputs.update({f"the overlay of image {name}": out / "overlays" / f"{name}.png" for name in names})
     inputs = [("--checkpoint", args.checkpoint), ("--K", args.K)]
-    inputs += [("--rgb", path) for path in args.rgb] + [("--depth", path) for path in args.depth]
+    inputs += [("--rgb", path) for path in args.rgb or ()] + [("--depth", path) for path in args.depth or ()]
     for option, path in inputs:
-        if not Path(path).is_file():
+        if path is None or not Path(path).is_file():
             continue
         for what, output in outputs.items():
             if output.resolve() == Path(path).resolve() or (output.exists() and os.path.samefile(output, path)):
