@@ -64,6 +64,7 @@ def _inputs(args: argparse.Namespace):
     from pathlib import Path
 
     from .common import choose_split, open_dataset
+    from ..datasets.files import describe_missing
     from ..engine.predict import parse_intrinsics, read_rgbd
 
     if (args.rgb is None) == (args.data is None):
@@ -74,6 +75,7 @@ def _inputs(args: argparse.Namespace):
         count = len(dataset) if args.max_images is None else min(args.max_images, len(dataset))
         keys = getattr(dataset, "image_keys", None)
         names = [f"{keys[n][0]:06d}_{keys[n][1]:06d}" if keys else f"{n:06d}" for n in range(count)]
+        _refuse_writing_over_inputs(args, names)
         return ((names[n], dataset[n][0], None) for n in range(count)), count
     if args.depth is None or len(args.depth) != len(args.rgb):
         raise ValueError(f"--depth needs one image per --rgb image ({len(args.rgb)}), got {len(args.depth or [])}")
@@ -81,15 +83,39 @@ def _inputs(args: argparse.Namespace):
         raise ValueError("--rgb images need their intrinsics: --K fx,fy,cx,cy or --K camera.json")
     K = parse_intrinsics(args.K)
     for rgb, depth in zip(args.rgb, args.depth):
-        for path in (rgb, depth):
+        for path, what in ((rgb, "--rgb image"), (depth, "--depth image")):
             if not Path(path).is_file():
-                raise FileNotFoundError(f"image {path} does not exist")
+                raise FileNotFoundError(describe_missing(path, what))
+    names = _image_names(args.rgb)
+    _refuse_writing_over_inputs(args, names)
     # read (and so check) every image before anything is written
     frames = [
         (name, read_rgbd(rgb, depth, K, depth_scale=args.depth_scale), K)
-        for name, rgb, depth in zip(_image_names(args.rgb), args.rgb, args.depth)
+        for name, rgb, depth in zip(names, args.rgb, args.depth)
     ]
     return frames, len(frames)
+
+
+def _refuse_writing_over_inputs(args: argparse.Namespace, names) -> None:
+    """Refuse a run whose predictions file or an overlay would be one of its input files."""
+    import os
+    from pathlib import Path
+
+    out = Path(args.out)
+    outputs = {"the predictions file": out / f"predictions.{args.format}"}
+    if args.overlay != "none":
+        outputs.update({f"the overlay of image {name}": out / "overlays" / f"{name}.png" for name in names})
+    inputs = [("--checkpoint", args.checkpoint), ("--K", args.K)]
+    inputs += [("--rgb", path) for path in args.rgb or ()] + [("--depth", path) for path in args.depth or ()]
+    for option, path in inputs:
+        if path is None or not Path(path).is_file():
+            continue
+        for what, output in outputs.items():
+            if output.resolve() == Path(path).resolve() or (output.exists() and os.path.samefile(output, path)):
+                raise ValueError(
+                    f"{what} would be written over the input {option} {path}: choose another --out, or move the "
+                    "input out of it"
+                )
 
 
 def _image_names(paths) -> list:

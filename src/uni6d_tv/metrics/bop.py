@@ -159,6 +159,8 @@ def symmetry_transforms(
     if not (isinstance(max_sym_disc_step, (int, float)) and 0 < max_sym_disc_step <= math.pi):
         raise ValueError(f"max_sym_disc_step must be in (0, pi], got {max_sym_disc_step!r}")
     discrete = torch.as_tensor(np.asarray(symmetries_discrete, dtype=np.float64)).reshape(-1, 4, 4)
+    if not torch.isfinite(discrete).all():
+        raise ValueError("symmetries_discrete must be finite [D, 4, 4] transformations: they hold NaN or inf")
     R_discrete = torch.cat((torch.eye(3, dtype=torch.float64)[None], discrete[:, :3, :3]))
     t_discrete = torch.cat((torch.zeros(1, 3, dtype=torch.float64), discrete[:, :3, 3]))
     if not len(symmetries_continuous):
@@ -511,7 +513,7 @@ class BopImage:
         else:
             from ..datasets.files import read_image
 
-            depth = read_image(Path(self.depth), "BOP depth image").astype(np.float64) * self.depth_scale
+            depth = read_image(Path(self.depth), "BOP depth image", depth=True).astype(np.float64) * self.depth_scale
         if depth.shape != (self.height, self.width):
             raise ValueError(
                 f"the depth of scene {self.scene_id} image {self.im_id} is {depth.shape}, expected {(self.height, self.width)}"
@@ -527,7 +529,7 @@ def read_bop_target_counts(path: Union[str, Path]) -> Dict[Tuple[int, int], Dict
         ValueError: on an entry without integer ``scene_id``, ``im_id``, ``obj_id`` and
             ``inst_count`` (BOP 2024's image-only lists have no ``inst_count``).
     """
-    from ..datasets.files import read_json
+    from ..datasets.files import json_int, read_json
 
     path = Path(path)
     entries = read_json(path, "BOP test targets file")
@@ -536,8 +538,11 @@ def read_bop_target_counts(path: Union[str, Path]) -> Dict[Tuple[int, int], Dict
     counts: Dict[Tuple[int, int], Dict[int, int]] = {}
     for n, entry in enumerate(entries):
         try:
-            key = (int(entry["scene_id"]), int(entry["im_id"]))
-            counts.setdefault(key, {})[int(entry["obj_id"])] = int(entry["inst_count"])
+            where = f"entry {n} of {path}"
+            scene_id, im_id, obj_id, inst_count = (
+                json_int(entry[key], where, key) for key in ("scene_id", "im_id", "obj_id", "inst_count")
+            )
+            counts.setdefault((scene_id, im_id), {})[obj_id] = inst_count
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(
                 f"entry {n} of {path} needs integer scene_id, im_id, obj_id and inst_count (a BOP 2019 "
