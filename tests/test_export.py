@@ -87,6 +87,33 @@ def test_onnxruntime_matches_eager_at_another_size(model, frames, tmp_path):
         assert differences["labels"] == 0
 
 
+@pytest.fixture(scope="module")
+def exported_at_64x80(tmp_path_factory):
+    """A model keeping every detection, exported at 64x80, and its ONNX file."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from uni6d_tv.export import export_onnx
+
+    model = small_model(box_score_thresh=0.0).eval()
+    frame = render_scene(SCENE_A)[0].as_subclass(torch.Tensor)
+    return model, export_onnx(model, tmp_path_factory.mktemp("onnx") / "uni6d.onnx", example_frame=frame)
+
+
+@pytest.mark.parametrize("height, width", [(480, 640), (240, 320), (600, 800), (720, 1280)])
+def test_onnxruntime_matches_eager_at_common_frame_sizes(exported_at_64x80, height, width):
+    """At 480x640 and 240x320 the model's scale (64/480, 64/240) is inexact: onnxruntime's
+    nearest Resize picked other depth and geometry pixels than eager did (issue 24)."""
+    from uni6d_tv.export import compare_onnx
+
+    model, path = exported_at_64x80
+    frame = render_scene(SCENE_B, height=height, width=width, focal=1.3 * width)[0].as_subclass(torch.Tensor)
+    with torch.no_grad():
+        assert len(model([frame])[0]["boxes"]) > 0
+    differences = compare_onnx(path, model, frame)
+    assert differences["labels"] == 0 and differences["boxes"] < 0.5, differences
+    assert max(differences[k] for k in ("scores", "rotations", "translations", "quaternions")) < 1e-4, differences
+
+
 def test_obj_coords_are_an_output_when_the_model_returns_them(model, frames):
     model.return_obj_coords = True
     try:

@@ -12,6 +12,7 @@ from torchvision.ops import roi_align
 from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, encode_rgbd, network_input
 from uni6d_tv.geometry import quaternion_to_rotation_matrix
 from uni6d_tv.models import ABCPredictor, RTPredictor, Uni6DTransform, loss_abc, loss_rt, project_obj_coords_on_boxes
+from uni6d_tv.models.transform import resize_nearest
 
 
 def cube_points(half=0.03, n=5):
@@ -295,6 +296,24 @@ def test_transform_resizes_rgb_bilinear_and_geometry_nearest():
     # boxes scale, poses stay
     torch.testing.assert_close(resized["boxes"], torch.tensor([[20.0, 15.0, 50.0, 45.0]]))
     assert resized["rotations"] is target["rotations"] and resized["translations"] is target["translations"]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    size=st.tuples(st.integers(1, 90), st.integers(1, 90)),
+    resized=st.tuples(st.integers(1, 200), st.integers(1, 200)),
+)
+def test_nearest_resize_gathers_the_pixels_of_interpolate(size, resized):
+    """Bit for bit what eager ``interpolate(mode="nearest")`` gives, at exact and inexact scales,
+    so the eager model's outputs stay as they were while ONNX now picks the same pixels."""
+    values = torch.rand(2, *size)
+    expected = torch.nn.functional.interpolate(values[None], size=resized, mode="nearest")[0]
+    assert torch.equal(resize_nearest(values, resized), expected)
+
+
+def test_nearest_resize_checks_its_input():
+    with pytest.raises(ValueError, match=r"\[C, H, W\].*\[1, 2, 4, 4\]"):
+        resize_nearest(torch.zeros(1, 2, 4, 4), (2, 2))
 
 
 def test_transform_multiscale_min_size():

@@ -8,7 +8,6 @@ leaves alone, and ``obj_coords``, a per-pixel map resized with the image.
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 from torchvision import _is_tracing
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
@@ -16,7 +15,51 @@ from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from ..frame import FRAME_LAYOUT, ChannelConfig, network_input
 from .validation import check_frame
 
-__all__ = ["Uni6DTransform"]
+__all__ = ["Uni6DTransform", "nearest_indices", "resize_nearest"]
+
+
+def nearest_indices(input_size: Union[int, Tensor], output_size: Union[int, Tensor]) -> Tensor:
+    """The source index of each output index of a nearest resize along one axis.
+
+    ``floor(i * (input_size / output_size))`` in float32, clamped to ``input_size - 1``: the
+    formula of ``F.interpolate(mode="nearest")`` given a size, so a gather at these indices
+    picks exactly the pixels that eager ``interpolate`` picks. ONNX's ``Resize`` derives its
+    source coordinates from the reciprocal scale instead, which rounds to another pixel at
+    some inexact scales; a traced gather takes the indices it is given.
+
+    Args:
+        input_size (int or Tensor): the axis length before resizing (a 0-d tensor while tracing).
+        output_size (int or Tensor): the axis length after resizing.
+
+    Returns:
+        Tensor: ``[output_size]`` int64 indices into ``[0, input_size)``.
+    """
+    # while tracing, shape entries are 0-d tensors that the graph computes; as_tensor would freeze them
+    input_size, output_size = (n if isinstance(n, Tensor) else torch.tensor(n) for n in (input_size, output_size))
+    scale = input_size.to(torch.float32) / output_size.to(torch.float32)
+    positions = torch.arange(output_size, dtype=torch.float32) * scale
+    return torch.min(positions.floor().to(torch.int64), input_size - 1)
+
+
+def resize_nearest(values: Tensor, size: Sequence[Union[int, Tensor]]) -> Tensor:
+    """Nearest resize of ``[C, H, W]`` values to ``size`` ``(H', W')`` by an integer gather.
+
+    Eager, it equals ``F.interpolate(values[None], size=size, mode="nearest")[0]`` bit for bit;
+    traced or exported to ONNX, it picks the same source pixels at every size (see
+    :func:`nearest_indices`).
+
+    Args:
+        values (Tensor): ``[C, H, W]``.
+        size (sequence of int or Tensor): the output ``(H', W')``.
+
+    Returns:
+        Tensor: ``[C, H', W']``, each pixel a copy of one source pixel.
+    """
+    if values.ndim != 3:
+        raise ValueError(f"resize_nearest expects [C, H, W] values, got {list(values.shape)}")
+    rows = nearest_indices(values.shape[-2], size[0]).to(values.device)
+    columns = nearest_indices(values.shape[-1], size[1]).to(values.device)
+    return values.index_select(-2, rows).index_select(-1, columns)
 
 
 class Uni6DTransform(GeneralizedRCNNTransform):
@@ -114,10 +157,10 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         # so rgb is image[:3] and the whole input is returned as it is
         if not _is_tracing() and size == image.shape[-2:]:
             return image, target
-        values = F.interpolate(image[None, FRAME_LAYOUT.rgb.stop :], size=size, mode="nearest")[0]
+        values = resize_nearest(image[FRAME_LAYOUT.rgb.stop :], size)
         if target is not None and "obj_coords" in target:
             # the same nearest sampling as torchvision's masks, so each coordinate stays on its mask
-            target["obj_coords"] = F.interpolate(target["obj_coords"][None], size=size, mode="nearest")[0]
+            target["obj_coords"] = resize_nearest(target["obj_coords"], size)
         return torch.cat((rgb, values)), target
 
     def batch_images(self, images: List[Tensor], size_divisible: int = 32) -> Tensor:
