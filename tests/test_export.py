@@ -168,11 +168,10 @@ def test_compiled_model_matches_eager(frames):
         torch.testing.assert_close(got[key], expected[key], rtol=1e-5, atol=1e-4, msg=key)
 
 
-def test_export_command_writes_a_checked_onnx_file(tmp_path, capsys):
-    pytest.importorskip("onnx")
-    pytest.importorskip("onnxruntime")
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A small untrained checkpoint that keeps every detection."""
     from conftest import FEW_PROPOSALS
-    from uni6d_tv.cli import main
     from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, save_checkpoint
 
     spec = ModelSpec(
@@ -182,16 +181,71 @@ def test_export_command_writes_a_checked_onnx_file(tmp_path, capsys):
          "mask_head_layers": [8], "box_score_thresh": 0.0, "box_detections_per_img": 4, **FEW_PROPOSALS},
     )  # fmt: skip
     torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("checkpoint") / "last.pt"
     save_checkpoint({"format": CHECKPOINT_FORMAT, "model_spec": spec.to_dict(), "model": spec.build().state_dict()},
-                    tmp_path / "last.pt")  # fmt: skip
+                    path)  # fmt: skip
+    return path
+
+
+def _export(checkpoint, out, *options):
+    from uni6d_tv.cli import main
+
+    return main(["export", "--checkpoint", str(checkpoint), "--format", "onnx", "--out", str(out),
+                 "--size", "48", "64", *options])  # fmt: skip
+
+
+def test_export_command_writes_a_checked_onnx_file(checkpoint, tmp_path, capsys):
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
     out = tmp_path / "uni6d.onnx"
-    status = main(["export", "--checkpoint", str(tmp_path / "last.pt"), "--format", "onnx", "--out", str(out),
-                   "--size", "48", "64"])  # fmt: skip
+    status = _export(checkpoint, out)
     printed = capsys.readouterr().out
     assert status == 0, printed
-    assert out.is_file()
-    assert "traced at 48x64" in printed and "synthetic frame (36x48)" in printed
-    largest = float(printed.split("largest difference: ")[1].split()[0])
-    assert 0 <= largest < 1e-2
-    for name in DETECTION_OUTPUTS:
-        assert f"    {name} " in printed
+    assert out.is_file() and [p.name for p in tmp_path.iterdir()] == ["uni6d.onnx"]
+    # checked at the traced size and at an inexact scale of it
+    assert "traced at 48x64" in printed and "(48x64)" in printed and "(37x49)" in printed
+    assert printed.count("max |difference|") == 2 * len(DETECTION_OUTPUTS)
+    assert "> tolerance" not in printed and f"written to {out}" in printed
+
+
+def test_export_command_refuses_to_replace_a_file_without_overwrite(checkpoint, tmp_path, capsys):
+    """0.6.0 replaced any existing --out (issue 23)."""
+    out = tmp_path / "uni6d.onnx"
+    out.write_bytes(b"an earlier export")
+    with pytest.raises(SystemExit) as refused:
+        _export(checkpoint, out)
+    assert refused.value.code == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == b"an earlier export"
+
+
+def test_export_command_never_replaces_the_checkpoint(checkpoint, tmp_path, capsys):
+    """0.6.0 wrote the graph over the checkpoint it exported when --out named it (issue 23)."""
+    before = checkpoint.read_bytes()
+    link = tmp_path / "same.pt"
+    link.symlink_to(checkpoint)
+    for out, options in ((checkpoint, ()), (link, ("--overwrite",))):
+        with pytest.raises(SystemExit) as refused:
+            _export(checkpoint, out, *options)
+        assert refused.value.code == 2
+        assert "is the checkpoint being exported" in capsys.readouterr().err
+    assert checkpoint.read_bytes() == before
+
+
+def test_a_failed_export_check_writes_nothing(checkpoint, tmp_path, capsys, monkeypatch):
+    """A mismatch leaves no file, and an existing --out as it was (0.6.0 left the failed graph, issue 23)."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    import uni6d_tv.export
+
+    def mismatch(path, model, frame):
+        return dict.fromkeys(TensorOutputs(model).output_names, 0.0) | {"boxes": 17.0}
+
+    monkeypatch.setattr(uni6d_tv.export, "compare_onnx", mismatch)
+    out = tmp_path / "uni6d.onnx"
+    assert _export(checkpoint, out) == 1
+    assert list(tmp_path.iterdir()) == []
+    assert "boxes on a synthetic frame at --size (48x64) differs from eager by 17" in capsys.readouterr().out
+    out.write_bytes(b"an earlier export")
+    assert _export(checkpoint, out, "--overwrite") == 1
+    assert out.read_bytes() == b"an earlier export" and [p.name for p in tmp_path.iterdir()] == ["uni6d.onnx"]

@@ -30,10 +30,24 @@ from typing import Dict, Iterator, Tuple, Union
 import torch
 from torch import nn, Tensor
 
-__all__ = ["DETECTION_OUTPUTS", "TensorOutputs", "export_onnx", "compare_onnx"]
+__all__ = ["DETECTION_OUTPUTS", "EXPORT_TOLERANCES", "TensorOutputs", "export_onnx", "compare_onnx"]
 
 #: The per-detection outputs of every Uni6D model, in the order :class:`TensorOutputs` returns them.
 DETECTION_OUTPUTS = ("boxes", "labels", "scores", "masks", "rotations", "translations", "quaternions")
+
+#: The largest absolute difference to eager that ``uni6d export`` accepts per output, in the
+#: output's units: boxes in pixels; a rotation-matrix or quaternion entry of 1e-3 is about 0.06
+#: degrees; translations and object coordinates in metres (0.5 mm); mask and score probabilities.
+EXPORT_TOLERANCES = {
+    "boxes": 0.5,
+    "labels": 0.0,
+    "scores": 1e-3,
+    "masks": 1e-2,
+    "rotations": 1e-3,
+    "translations": 5e-4,
+    "quaternions": 1e-3,
+    "obj_coords": 5e-4,
+}
 
 
 class TensorOutputs(nn.Module):
@@ -166,6 +180,12 @@ def compare_onnx(path: Union[str, os.PathLike], model: nn.Module, frame: Tensor)
         expected = wrapper(frame)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = session.run(list(wrapper.output_names), {"frame": frame.numpy()})
+    if len(expected[0]) == 0:
+        warnings.warn(
+            f"the eager model finds no detections in the {list(frame.shape)} frame compared: only the "
+            "(empty) outputs' shapes were checked; compare on a frame with objects the model detects",
+            stacklevel=2,
+        )
     differences = {}
     for name, eager, exported in zip(wrapper.output_names, expected, got):
         exported = torch.from_numpy(exported)

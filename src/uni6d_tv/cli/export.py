@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import os
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING, List, Tuple
 
-from .common import add_command_parser, add_dataset_arguments, output_folder, positive_int
+from .common import add_command_parser, add_dataset_arguments, finite_float, output_folder, positive_int
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["add_parser", "run"]
 
@@ -14,14 +19,17 @@ _EXAMPLES = """\
 examples:
   uni6d export --checkpoint runs/r18/last.pt --format onnx --out uni6d.onnx
   uni6d export --checkpoint runs/r18/last.pt --format onnx --out uni6d.onnx --data data/synth --split test
+  uni6d export --checkpoint runs/r18/last.pt --out uni6d.onnx --size 720 1280 --overwrite
 
-Traces the model on a synthetic --size frame and writes one graph for frames of any size:
+Traces the model on a synthetic --size frame and builds one graph for frames of any size:
 input "frame" [8, H, W] (an encode_rgbd frame), outputs boxes, labels, scores, masks,
 rotations, translations, quaternions (and obj_coords if the model returns them), each with a
 dynamic number of detections. Thresholds and resize sizes are those of the checkpoint.
-It then runs the file in onnxruntime and the model eagerly on one frame of another size (the
-first image of --data, else a synthetic frame) and prints the largest difference per output.
-A synthetic frame may give no detections with a trained model: use --data to compare poses.
+It then runs the graph in onnxruntime and the model eagerly on a synthetic frame at --size
+(your frames' size), on one of another size, and on the first image of --data when given,
+and prints the largest difference per output. --out is written only when every output is
+within its tolerance; an existing --out is replaced only with --overwrite. A synthetic frame
+may give no detections with a trained model (a warning says so): use --data to compare poses.
 Needs the export extra: pip install uni6d-tv[export].
 """
 
@@ -41,8 +49,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--size", type=positive_int, nargs=2, metavar=("H", "W"), default=(480, 640),
                         help="height and width of the synthetic frame traced (default 480 640)")
     parser.add_argument("--opset", type=positive_int, default=17, help="ONNX opset version (default 17)")
-    parser.add_argument("--atol", type=float, default=1e-2,
-                        help="fail (status 1) when an output differs from eager by more (default 1e-2)")
+    parser.add_argument("--atol", type=finite_float, default=None,
+                        help="one tolerance for every output instead of the defaults (boxes 0.5 px, labels 0, "
+                             "scores 1e-3, masks 1e-2, rotation and quaternion entries 1e-3, translations "
+                             "5e-4 m): an output differing from eager by more fails the export (status 1)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out file (never the checkpoint itself)")
     data = parser.add_argument_group("the frame compared: the first image of --data (default a synthetic frame)")
     add_dataset_arguments(data, split="test", required=False)
     parser.set_defaults(func=run)
@@ -63,40 +75,78 @@ def _synthetic_frame(height: int, width: int, seed: int):
     return encode_rgbd(rgb, depth, K)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Export as the parsed arguments say; print the largest difference to eager."""
-    from ..export import compare_onnx, export_onnx
-    from ..engine.checkpoint import load_model
+def _check_frames(args: argparse.Namespace) -> List[Tuple[str, "torch.Tensor"]]:
+    """The frames the export is checked on, each with what it is: a synthetic frame at --size,
+    one at an inexact scale of it, and the first image of --data when given."""
     from .common import open_dataset
+
+    height, width = args.size
+    frames = [
+        (f"a synthetic frame at --size ({height}x{width})", _synthetic_frame(height, width, seed=1)),
+        # a size whose resize scale is no ratio of small integers: the case where a runtime's own
+        # nearest-neighbour rounding would pick other pixels than eager
+        ("a synthetic frame of another size", _synthetic_frame(height * 3 // 4 + 1, width * 3 // 4 + 1, seed=2)),
+    ]
+    if args.data is not None:
+        dataset = open_dataset(args.data, args.split, dataset_format=args.dataset_format, models_dir=args.models_dir)
+        frames.append((f"the first image of {args.data} {args.split}", dataset[0][0]))
+    return frames
+
+
+def _refuse_to_replace(out: Path, checkpoint: Path, *, overwrite: bool) -> None:
+    """Refuse an ``--out`` that is the checkpoint, or any existing file without ``--overwrite``."""
+    if out.exists() and checkpoint.exists() and os.path.samefile(out, checkpoint):
+        raise ValueError(f"--out {out} is the checkpoint being exported: choose another file")
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder: expected the .onnx file to write")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"--out {out} exists: pass --overwrite to replace it, or choose another file")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Export as the parsed arguments say; replace ``--out`` only when every check passes."""
+    from .._temporary_files import mkstemp_like_open
+    from ..engine.checkpoint import load_model
+    from ..export import EXPORT_TOLERANCES, compare_onnx, export_onnx
 
     try:
         import onnx  # noqa: F401 - torch.onnx.export needs it
     except ImportError as exc:
         raise ImportError("uni6d export --format onnx needs onnx and onnxruntime: pip install uni6d-tv[export]") from exc
     out = Path(args.out).expanduser()
+    _refuse_to_replace(out, Path(args.checkpoint).expanduser(), overwrite=args.overwrite)
     output_folder(str(out.parent), what="folder of the export file (--out)")
-    height, width = args.size
-    if args.data is not None:
-        dataset = open_dataset(args.data, args.split, dataset_format=args.dataset_format, models_dir=args.models_dir)
-        check_frame, check_what = dataset[0][0], f"the first image of {args.data} {args.split}"
-    else:
-        check_frame = _synthetic_frame(height * 3 // 4, width * 3 // 4, seed=1)
-        check_what = "a synthetic frame"
+    frames = _check_frames(args)
     model, spec, _ = load_model(args.checkpoint, arch_prefix="uni6d")
-    with warnings.catch_warnings():
-        # torch's and torchvision's notes on their own tracing paths (stock Mask R-CNN prints
-        # them too); the comparison below is what checks the file
-        warnings.filterwarnings("ignore", module=r"(torch|torchvision)(\.|$)")
-        export_onnx(model, out, example_frame=_synthetic_frame(height, width, seed=0), opset_version=args.opset)
-    differences = compare_onnx(out, model, check_frame)
-    largest = max(differences, key=differences.get)
-    frame_size = "x".join(str(s) for s in check_frame.shape[-2:])
-    print(f"uni6d export: {spec.arch} traced at {height}x{width}, written to {out}")
-    print(f"  onnxruntime vs eager on {check_what} ({frame_size}):")
-    for name, difference in differences.items():
-        print(f"    {name:<13} max |difference| {difference:.3g}")
-    print(f"  largest difference: {differences[largest]:.3g} ({largest})")
-    if differences[largest] > args.atol:
-        print(f"uni6d export: error: {largest} differs from eager by {differences[largest]:.3g} > --atol {args.atol:g}")
-        return 1
+    height, width = args.size
+    # written beside --out and renamed onto it only once the checks pass: a failed export
+    # leaves no file and the old one as it was
+    descriptor, temporary = mkstemp_like_open(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    os.close(descriptor)
+    try:
+        with warnings.catch_warnings():
+            # torch's and torchvision's notes on their own tracing paths (stock Mask R-CNN prints
+            # them too); the comparison below is what checks the file
+            warnings.filterwarnings("ignore", module=r"(torch|torchvision)(\.|$)")
+            export_onnx(model, temporary, example_frame=_synthetic_frame(height, width, seed=0), opset_version=args.opset)
+        print(f"uni6d export: {spec.arch} traced at {height}x{width}")
+        failures = []
+        for what, frame in frames:
+            differences = compare_onnx(temporary, model, frame)
+            frame_size = "x".join(str(s) for s in frame.shape[-2:])
+            print(f"  onnxruntime vs eager on {what} ({frame_size}):")
+            for name, difference in differences.items():
+                tolerance = EXPORT_TOLERANCES[name] if args.atol is None else args.atol
+                flag = "" if difference <= tolerance else "  > tolerance"
+                print(f"    {name:<13} max |difference| {difference:.3g} (tolerance {tolerance:g}){flag}")
+                if flag:
+                    failures.append(f"{name} on {what} differs from eager by {difference:.3g} > {tolerance:g}")
+        if failures:
+            print(f"uni6d export: error: {'; '.join(failures)}; {out} was not written")
+            return 1
+        os.replace(temporary, out)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+    print(f"uni6d export: checked, written to {out}")
     return 0
