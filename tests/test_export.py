@@ -150,6 +150,61 @@ def test_loads_the_dict_extra_state_of_0_2_0_checkpoints():
         small_model().load_state_dict(state)
 
 
+def _innermost_library_frame(error):
+    """``path:line`` of the innermost uni6d_tv or torchvision frame of an error and its causes."""
+    import traceback
+
+    frames = []
+    while error is not None:
+        frames += [f for f in traceback.extract_tb(error.__traceback__) if "uni6d_tv" in f.filename or "torchvision" in f.filename]
+        error = error.__cause__ or error.__context__
+    assert frames, "no uni6d_tv or torchvision frame in the traceback"
+    innermost = frames[-1]
+    return f"{innermost.filename}:{innermost.lineno}"
+
+
+@pytest.fixture(scope="module")
+def rt_wrapper_and_frame():
+    model = small_model(box_score_thresh=0.0, pose_source="rt").eval()
+    return TensorOutputs(model).eval(), render_scene(SCENE_A)[0].as_subclass(torch.Tensor)
+
+
+def test_torch_export_first_fails_in_torchvision(rt_wrapper_and_frame):
+    """The package's own code traces: torch.export first stops at torchvision's data-dependent
+    guard in the RPN's NMS (0.6.0 stopped at the frame check's ``if bad.any()``, issue 24)."""
+    wrapper, frame = rt_wrapper_and_frame
+    with torch.no_grad(), pytest.raises(Exception) as failed:
+        torch.export.export(wrapper, (frame,))
+    assert "torchvision/ops/boxes.py" in _innermost_library_frame(failed.value)
+
+
+def test_onnx_dynamo_export_first_fails_in_torchvision(rt_wrapper_and_frame, tmp_path):
+    pytest.importorskip("onnxscript", reason="torch.onnx.export(dynamo=True) needs onnxscript (the export extra)")
+    wrapper, frame = rt_wrapper_and_frame
+    with torch.no_grad(), pytest.raises(Exception) as failed:
+        torch.onnx.export(wrapper, (frame,), str(tmp_path / "uni6d.onnx"), dynamo=True, fallback=False)
+    assert "torchvision/ops/boxes.py" in _innermost_library_frame(failed.value)
+
+
+def test_the_frame_check_is_an_assertion_of_an_exported_graph():
+    """While torch.export traces, the frame's bounds become a runtime assertion of the graph."""
+    from uni6d_tv.frame import ChannelConfig, encode_rgbd
+    from uni6d_tv.models.validation import check_images
+
+    class Checked(torch.nn.Module):
+        def forward(self, frame):
+            check_images([frame], channels=ChannelConfig())
+            return frame.sum()
+
+    K = [[10.0, 0.0, 4.5], [0.0, 10.0, 3.5], [0.0, 0.0, 1.0]]
+    frame = encode_rgbd(torch.rand(3, 8, 10), torch.full((8, 10), 0.5), K).as_subclass(torch.Tensor)
+    exported = torch.export.export(Checked(), (frame,)).module()
+    torch.testing.assert_close(exported(frame), frame.sum())
+    frame[3, 2, 2] = float("nan")
+    with pytest.raises(RuntimeError, match="assertion"):
+        exported(frame)
+
+
 @pytest.mark.slow
 def test_compiled_model_matches_eager(frames):
     """torch.compile captures the whole model (TorchDynamo, with the eager backend: inductor's

@@ -41,6 +41,8 @@ _FRAME_RANGES = torch.tensor(
     [[-10.0, 10.0]] * 3 + [[0.0, 1e3]] + [[-1e5, 1e5]] * 2 + [[-1e4, 1e4]] * 2, dtype=torch.float64
 )
 
+_FRAME_VALUES = "RGB in [0, 1], depth >= 0 metres with 0 for missing, u and v in pixels, x and y in metres"
+
 _TARGET_FIELDS = {
     "boxes": "[N, 4] float (x1, y1, x2, y2) boxes in pixels",
     "labels": "[N] int64 class ids",
@@ -116,14 +118,19 @@ def check_images(images: Any, *, channels: ChannelConfig, dtype: Optional[torch.
         # one pass: NaN propagates into the channel minima and maxima
         minima, maxima = image.detach().flatten(1).aminmax(dim=1)
         minima, maxima = minima.cpu().double(), maxima.cpu().double()
-        bad = ~((minima >= low) & (maxima <= high))
-        if bad.any():
-            channel = int(bad.nonzero()[0])
+        within = (minima >= low) & (maxima <= high)
+        if torch.compiler.is_compiling():
+            # torch.export and dynamo cannot branch on a frame's values: the check becomes an
+            # assertion of the captured graph, whose message cannot quote the values
+            torch._check_tensor_all_with(
+                ValueError, within, lambda: f"images[{index}] holds values outside an encode_rgbd frame's bounds ({_FRAME_VALUES})"
+            )
+        elif not within.all():
+            channel = int((~within).nonzero()[0])
             raise ValueError(
                 f"images[{index}] channel {FRAME_LAYOUT.names[channel]!r} holds values in "
                 f"[{minima[channel].item():.4g}, {maxima[channel].item():.4g}]; an encode_rgbd frame holds finite "
-                f"values in [{low[channel].item():g}, {high[channel].item():g}] there (RGB in [0, 1], depth >= 0 "
-                "metres with 0 for missing, u and v in pixels, x and y in metres)"
+                f"values in [{low[channel].item():g}, {high[channel].item():g}] there ({_FRAME_VALUES})"
             )
         sizes.append((int(image.shape[1]), int(image.shape[2])))
     return sizes
