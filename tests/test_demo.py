@@ -233,6 +233,16 @@ def test_tiny_demo_end_to_end(tmp_path):
 
     assert bop_results_filename("uni6d-demo", "data", "train_synt") == _BOP_RESULTS_NAME
     assert (out / _BOP_RESULTS_NAME).read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
+    # `uni6d score` on the demo's outputs takes the held-out targets written beside the results
+    # (not the training scene of the same split folder): it prints the demo's AR, with no warning
+    scored = subprocess.run(
+        [sys.executable, "-m", "uni6d_tv.cli", "score", "--data", str(out / "data"), "--split", "train_synt",
+         "--results", str(out / _BOP_RESULTS_NAME)],
+        capture_output=True, text=True, env=_subprocess_env(), timeout=300,
+    )  # fmt: skip
+    assert scored.returncode == 0, scored.stderr[-3000:]
+    assert "warning" not in scored.stdout and "test_targets_bop19.json (beside --results)" in scored.stdout
+    assert scored.stdout.split("all (pooled)")[1].split()[4] == f"{100 * summary['bop']['bop_ar']:.2f}"
 
     overlays = sorted((out / "overlays").glob("*.png"))
     assert len(overlays) == TINY["num_overlays"] == len(summary["overlays"])

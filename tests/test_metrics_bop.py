@@ -261,6 +261,47 @@ def test_uni6d_score_scores_a_results_csv_of_a_synthetic_bop_folder(synth_test_s
     assert pooled[1] == "-" and 0.0 < float(pooled[2]) < 100.0 and pooled[4] == "-"
 
 
+def test_written_targets_give_the_scores_of_no_target_list(two_objects, tmp_path):
+    from uni6d_tv.metrics import read_bop_target_counts, write_bop_target_counts
+
+    models, _ = two_objects
+    poses = [(1, np.eye(3), np.array([-0.06, 0.0, 0.6])), (1, np.eye(3), np.array([0.0, 0.05, 0.8])),
+             (2, np.eye(3), np.array([0.07, 0.01, 0.7]))]  # fmt: skip
+    image = _image(models, poses, visib=[0.9, 0.05, 0.5])
+    path = write_bop_target_counts(tmp_path / "test_targets_bop19.json", [image])
+    counts = read_bop_target_counts(path)
+    assert counts == {(image.scene_id, image.im_id): {1: 1, 2: 1}}  # the 5 % visible instance is no target
+    estimates = _estimates(image, shift=(0.004, 0.0, 0.0))
+    scorer = BopScorer(models, errors=["mssd", "mspd"])
+    with_list = scorer.score([replace(image, targets=counts[(image.scene_id, image.im_id)])], estimates)
+    assert with_list.overall == scorer.score([image], estimates).overall
+
+
+def test_uni6d_score_takes_the_targets_beside_the_results_and_warns_of_images_without_estimates(
+    synth_test_split, tmp_path, capsys
+):
+    """0.6.0 scored every image of the split with no warning: the demo's training images
+    counted as misses (issue 24)."""
+    from uni6d_tv.metrics import open_bop_split, write_bop_target_counts
+
+    images, _, _ = open_bop_split(synth_test_split, "test")
+    first = images[0]
+    truth = [BopResult(first.scene_id, first.im_id, int(o), 1.0, R, t)
+             for o, R, t in zip(first.obj_ids, first.rotations, first.translations)]  # fmt: skip
+    results = write_bop_results(tmp_path / "gt_synth-test.csv", truth)
+    arguments = ["score", "--data", str(synth_test_split), "--results", str(results), "--errors", "mssd,mspd"]
+    assert main(arguments) == 0
+    printed = capsys.readouterr().out
+    assert "warning: 1 of the 2 images scored have no estimate" in printed
+    assert float(printed.split("all (pooled)")[1].split()[3]) < 100.0
+
+    write_bop_target_counts(tmp_path / "test_targets_bop19.json", [first])
+    assert main(arguments) == 0
+    printed = capsys.readouterr().out
+    assert "warning" not in printed and "(beside --results)" in printed
+    assert printed.split("all (pooled)")[1].split()[2:4] == ["100.00", "100.00"]
+
+
 def test_uni6d_score_refuses_a_missing_results_file(synth_test_split, tmp_path, capsys):
     with pytest.raises(SystemExit) as excinfo:
         main(["score", "--data", str(synth_test_split), "--results", str(tmp_path / "none.csv")])

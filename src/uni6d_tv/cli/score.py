@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 from .common import add_command_parser, output_folder, positive_int
 
@@ -19,8 +20,11 @@ examples:
 Scores the estimates of a BOP results CSV (scene_id,im_id,obj_id,score,R,t,time; this
 package's or any other method's) against the dataset's ground truth with the BOP 2019-2020
 score: AR = (AR_VSD + AR_MSSD + AR_MSPD) / 3, per object and pooled. The errors are computed
-on models_eval/ when the dataset has it, and the targets are test_targets_bop19.json when the
-dataset has it (for a test split). With --out it writes bop_scores.csv and bop_scores.json.
+on models_eval/ when the dataset has it. The targets are the test_targets_bop19.json beside
+--results when there is one (`uni6d demo` writes its held-out images' there), else the
+dataset's (for a test split), else every instance at least 10 % visible. A warning counts the
+scored images without any estimate: each of their targets is a miss.
+With --out it writes bop_scores.csv and bop_scores.json.
 """
 
 
@@ -37,7 +41,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--split", default="test", help="the split folder (default test)")
     parser.add_argument("--results", metavar="CSV", required=True, help="a BOP results CSV")
     parser.add_argument("--targets-file", metavar="JSON", default="auto",
-                        help="test-target list; default: test_targets_bop19.json when the dataset has it")  # fmt: skip
+                        help="test-target list; default: the test_targets_bop19.json beside --results (as "
+                             "`uni6d demo` writes it), else the dataset's for a test split")  # fmt: skip
     parser.add_argument("--models-dir", default="auto",
                         help="model folder inside --data; default: models_eval when present, else models")  # fmt: skip
     parser.add_argument("--errors", default="vsd,mssd,mspd",
@@ -52,14 +57,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Score as the parsed arguments say."""
     from ..metrics import BopScorer, open_bop_split, read_bop_results
+    from ..metrics.bop import BOP_TARGETS_NAME
 
     errors = tuple(e.strip() for e in args.errors.split(",") if e.strip())
     out = output_folder(args.out, what="score output folder (--out)") if args.out else None
     started = time.perf_counter()
     estimates = read_bop_results(args.results)
-    images, models, models_name = open_bop_split(
-        args.data, args.split, targets_file=args.targets_file, models_dir=args.models_dir
-    )
+    targets_file = args.targets_file
+    beside_results = Path(args.results).expanduser().parent / BOP_TARGETS_NAME
+    if targets_file == "auto" and beside_results.is_file():
+        targets_file = beside_results
+        print(f"uni6d score: targets from {beside_results} (beside --results)")
+    images, models, models_name = open_bop_split(args.data, args.split, targets_file=targets_file, models_dir=args.models_dir)
+    estimated = {(e.scene_id, e.im_id) for e in estimates}
+    missed = [im for im in images if (im.scene_id, im.im_id) not in estimated]
+    if missed:
+        print(f"uni6d score: warning: {len(missed)} of the {len(images)} images scored have no estimate in "
+              f"{args.results}, so each of their targets counts as a miss; if the results cover only some images "
+              f"of --split {args.split}, pass the test-target list they were made for with --targets-file")  # fmt: skip
     scorer = BopScorer(models, errors=errors, models_name=models_name)
     scores = scorer.score(images, estimates, workers=args.workers)
     seconds = time.perf_counter() - started

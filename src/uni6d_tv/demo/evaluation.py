@@ -34,6 +34,7 @@ class DemoScores:
             and BOP results, from :func:`uni6d_tv.engine.evaluate`.
         baseline (PoseReport): the baseline's pose report, on the model's detections.
         bop (BopScore): the model's BOP 2019 average recall on the same images.
+        bop_images (list[BopImage]): those images' ground truth, as scored.
         outputs (list[dict]): the model's outputs on the first ``num_overlays`` test images.
         eval_points (dict[int, Tensor]): ``[Q, 3]`` the points each class was scored on.
     """
@@ -41,6 +42,7 @@ class DemoScores:
     model: EvaluationResult
     baseline: Any
     bop: Any
+    bop_images: List[Any]
     outputs: List[Dict[str, Tensor]]
     eval_points: Dict[int, Tensor]
 
@@ -95,5 +97,6 @@ def score_demo(
         timing_images=_TIMING_BATCHES * settings.batch_size, on_batch=score_baseline,
     )  # fmt: skip
     # the BOP 2019 average recall of the model on the same held-out images
-    bop = BopScorer(test_set.models, models_name="models").score(load_bop_images(test_set), result.bop_results)
-    return DemoScores(result, baseline_poses.compute(), bop, kept_outputs, eval_points)
+    bop_images = load_bop_images(test_set)
+    bop = BopScorer(test_set.models, models_name="models").score(bop_images, result.bop_results)
+    return DemoScores(result, baseline_poses.compute(), bop, bop_images, kept_outputs, eval_points)

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any, List, Mapping, Tuple
 import torch
 
 from ..engine.evaluate import pose_source_table
-from ..metrics import write_bop_results
+from ..metrics import write_bop_results, write_bop_target_counts
 from .evaluation import DemoScores
 from .settings import DemoSettings
 
@@ -162,6 +162,9 @@ def write_reports(
     baseline_report.to_csv(paths["table_csv_baseline"])
     if scores.model.bop_results:  # the BOP toolkit rejects a results file without estimates
         write_bop_results(paths["bop_results"], scores.model.bop_results)
+    # the held-out images' targets beside the results: `uni6d score` takes them from there,
+    # and scores the held-out images only, not the training scene of the same split folder
+    write_bop_target_counts(paths["bop_targets"], scores.bop_images)
     summary = {
         "model": result.model,
         "baseline": result.baseline,

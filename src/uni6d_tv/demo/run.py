@@ -29,6 +29,7 @@ from ..datasets import BOPDataset
 from ..engine import TrainConfig, fit
 from ..engine.checkpoint import ModelSpec, check_writable_dir, model_spec_for
 from ..frame import ChannelConfig
+from ..metrics.bop import BOP_TARGETS_NAME
 from ..synth.generate import generate_dataset
 from ..synth.objects import procedural_objects, ycb_objects
 from ..synth.scene import SceneConfig
@@ -98,7 +99,7 @@ class DemoResult:
         out_dir (Path): the demo folder.
         paths (dict[str, Path]): every output by name (``dataset``, ``checkpoint``, ``log``,
             ``table_text``, ``table_markdown``, ``table_csv_model``, ``table_csv_baseline``,
-            ``bop_results``, ``summary``, ``overlays``).
+            ``bop_results``, ``bop_targets``, ``summary``, ``overlays``).
         overlays (list[Path]): the overlay PNGs.
         model (dict[str, float]): the model's headline pose numbers (pooled).
         baseline (dict[str, float]): the baseline's, on the same detections.
@@ -136,6 +137,7 @@ def _outputs(out_dir: Path) -> Dict[str, Path]:
         "table_csv_model": out_dir / "results_model.csv",
         "table_csv_baseline": out_dir / "results_baseline.csv",
         "bop_results": out_dir / _BOP_RESULTS_NAME,
+        "bop_targets": out_dir / BOP_TARGETS_NAME,
         "summary": out_dir / "summary.json",
         "overlays": out_dir / _OVERLAYS,
     }
@@ -182,8 +184,10 @@ def run_demo(
     the training set, the following scenes the test set), ``train/`` (``last.pt``,
     ``log.jsonl``), ``results.txt`` / ``results.md`` (model and baseline tables),
     ``results_model.csv`` / ``results_baseline.csv`` (per-object rows),
-    ``uni6d-demo_data-train-synt.csv`` (BOP results, named as the BOP toolkit parses them), ``summary.json`` and ``overlays/*.png`` (ground truth, model
-    and baseline side by side).
+    ``uni6d-demo_data-train-synt.csv`` (BOP results, named as the BOP toolkit parses them),
+    ``test_targets_bop19.json`` (the held-out images' targets, which ``uni6d score`` reads
+    beside the results), ``summary.json`` and ``overlays/*.png`` (ground truth, model and
+    baseline side by side).
 
     Args:
         out_dir (str or PathLike): the demo folder (created).

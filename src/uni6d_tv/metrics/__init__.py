@@ -26,6 +26,7 @@ from .bop import (
     mssd_error,
     open_bop_split,
     read_bop_target_counts,
+    write_bop_target_counts,
     symmetry_transforms,
     vsd_error,
 )
@@ -80,6 +81,7 @@ __all__ = [
     "vsd_error",
     "BopImage",
     "read_bop_target_counts",
+    "write_bop_target_counts",
     "load_bop_images",
     "open_bop_split",
     "BopScorer",

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -79,12 +80,14 @@ __all__ = [
     "BOP_MSPD_REFERENCE_WIDTH",
     "BOP_MAX_SYM_DISC_STEP",
     "BOP_VISIB_GT_MIN",
+    "BOP_TARGETS_NAME",
     "symmetry_transforms",
     "mssd_error",
     "mspd_error",
     "vsd_error",
     "BopImage",
     "read_bop_target_counts",
+    "write_bop_target_counts",
     "load_bop_images",
     "open_bop_split",
     "BopScorer",
@@ -112,6 +115,8 @@ BOP_MSPD_REFERENCE_WIDTH = 640
 BOP_MAX_SYM_DISC_STEP = 0.01
 #: Smallest visible fraction of a ground-truth instance that counts as a target.
 BOP_VISIB_GT_MIN = 0.1
+#: The file name of a BOP 2019 test-target list, in a dataset folder or beside a results file.
+BOP_TARGETS_NAME = "test_targets_bop19.json"
 
 
 # --- symmetries ------------------------------------------------------------------------------
@@ -546,6 +551,35 @@ def read_bop_target_counts(path: Union[str, Path]) -> Dict[Tuple[int, int], Dict
     return counts
 
 
+def write_bop_target_counts(
+    path: Union[str, Path], images: Sequence[BopImage], *, visib_gt_min: float = BOP_VISIB_GT_MIN
+) -> Path:
+    """Write the targets of ``images`` as a BOP 2019 test-target list (``test_targets_bop19.json``).
+
+    Each image lists, per object, the ``inst_count`` of its instances at least ``visib_gt_min``
+    visible: the targets :class:`BopScorer` takes from these images without a list, so scoring
+    with the file gives the same AR and leaves out every image it does not name. Written
+    atomically.
+
+    Args:
+        path (str or Path): the ``.json`` file to write.
+        images (Sequence[BopImage]): the scored images, e.g. from :func:`load_bop_images`.
+        visib_gt_min (float): the smallest ``visib_fract`` of a target instance.
+
+    Returns:
+        Path: ``path``.
+    """
+    from .._temporary_files import write_text_atomically
+
+    entries = []
+    for image in images:
+        visible = image.obj_ids[image.visib_fract >= visib_gt_min].tolist()
+        for obj_id in sorted(set(visible)):
+            entries.append({"im_id": int(image.im_id), "inst_count": visible.count(obj_id), "obj_id": int(obj_id),
+                            "scene_id": int(image.scene_id)})  # fmt: skip
+    return write_text_atomically(path, json.dumps(entries, indent=1) + "\n", what="BOP test-target list")
+
+
 def load_bop_images(dataset: Any, *, targets_file: Union[str, Path, None] = None) -> List[BopImage]:
     """The ground truth of a :class:`~uni6d_tv.datasets.BOPDataset`'s images, for :class:`BopScorer`.
 
@@ -627,7 +661,7 @@ def open_bop_split(
     if models_dir in (None, "auto"):
         models_dir = "models_eval" if (root / "models_eval" / "models_info.json").is_file() else "models"
     targets = _chosen_file(
-        root, targets_file, root / "test_targets_bop19.json" if split.startswith("test") else root / "no targets"
+        root, targets_file, root / BOP_TARGETS_NAME if split.startswith("test") else root / "no targets"
     )
     models = load_bop_models(root / models_dir)
     dataset = BOPDataset(root, split, models=models, targets_file=targets)
