@@ -23,9 +23,11 @@ from uni6d_tv.overlay import (
     draw_poses,
     frame_rgb,
     intrinsics_from_frame,
+    legend_bar,
     side_by_side,
     titled_panel,
 )
+from uni6d_tv.overlay import _place_captions
 from uni6d_tv.engine.predict import (
     PREDICTION_CSV_COLUMNS,
     detection_records,
@@ -164,8 +166,8 @@ def test_draw_poses_draws_the_projected_box_corners():
             assert out[:, v, u].any(), (u, v)
     masked = draw_poses(image, prediction, K)  # no points: masks and boxes only
     assert masked[:, 21:39, 30].any() and not masked[:, 5, 5].any()
-    none = draw_poses(image, prediction, K, score_threshold=0.95)
-    assert torch.equal(none, image)
+    none = draw_poses(image, prediction, K, score_threshold=0.95)  # "no detections" across the middle
+    assert none[:, 28:36].any() and not none[:, :10].any() and not none[:, -10:].any()
     with pytest.raises(ValueError, match="style"):
         draw_poses(image, prediction, K, style="axes")
 
@@ -206,6 +208,75 @@ def test_titled_panels_side_by_side():
     assert (row[:, 60:, -80:] == 255).all()  # the untitled panel is padded white below
     with pytest.raises(ValueError, match="uint8"):
         titled_panel(image.float(), "x")
+
+
+def test_captions_do_not_cover_small_objects():
+    """A caption above a small box at the top edge was pushed down onto it (issue 24)."""
+    boxes = [[10.0, 2.0, 18.0, 10.0], [60.0, 40.0, 68.0, 48.0], [60.0, 40.0, 68.0, 48.0]]
+    corners = _place_captions(boxes, [(40, 12)] * 3, 100, 80)
+    rects = [(x, y, x + 40, y + 12) for x, y in corners]
+    for rect in rects:
+        for x1, y1, x2, y2 in boxes:
+            assert rect[2] <= x1 or x2 <= rect[0] or rect[3] <= y1 or y2 <= rect[1], (rect, boxes)
+    assert all(0 <= x <= 60 and 0 <= y <= 68 for x, y in corners)
+    second, third = rects[1:]  # the two captions of one box do not overlap either
+    assert second[3] <= third[1] or third[3] <= second[1] or second[2] <= third[0] or third[2] <= second[0]
+
+
+def test_legend_bar_lists_each_class_colour_and_wraps():
+    image = torch.zeros(3, 60, 80, dtype=torch.uint8)
+    out = legend_bar(image, [2, 1, 2], class_names={1: "cracker box", 2: "mug"})
+    assert out.shape[1] > 60 and torch.equal(out[:, :60], image)
+    bar = out[:, 60:]
+    for label in (1, 2):
+        assert _pixels_of(bar, class_colour(label)).sum() > 10
+    many = legend_bar(image, range(1, 9), class_names={n: f"object {n}" for n in range(1, 9)})
+    assert many.shape[1] - 60 > 2 * (out.shape[1] - 60) - 8  # wrapped onto several lines
+    assert legend_bar(image, []) is image
+
+
+def test_predict_overlays_carry_a_title_and_say_when_nothing_is_detected(tmp_path, capsys):
+    from conftest import FEW_PROPOSALS
+    from uni6d_tv.cli import main
+
+    spec = ModelSpec(
+        "uni6d_resnet18_fpn",
+        {"num_classes": 3, "weights_backbone": None, "min_size": 48, "max_size": 64, "channels": "rgbd+uv+pe",
+         "object_points": torch.rand(3, 8, 3) * 0.05, "num_model_points": 8, "representation_size": 32,
+         "mask_head_layers": [8], "box_score_thresh": 0.0, "box_detections_per_img": 4, **FEW_PROPOSALS},
+    )  # fmt: skip
+    torch.manual_seed(0)
+    save_checkpoint({"format": CHECKPOINT_FORMAT, "model_spec": spec.to_dict(), "model": spec.build().state_dict()},
+                    tmp_path / "last.pt")  # fmt: skip
+    rgb = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "c.png"), rgb[:, :, ::-1])
+    cv2.imwrite(str(tmp_path / "d.png"), np.full((48, 64), 750, dtype=np.uint16))
+    arguments = ["predict", "--checkpoint", str(tmp_path / "last.pt"), "--rgb", str(tmp_path / "c.png"), "--depth",
+                 str(tmp_path / "d.png"), "--K", "60,60,31.5,23.5", "--depth-scale", "0.001", "--no-progress",
+                 "--pose-source", "rt"]  # fmt: skip
+    assert main([*arguments, "--score-threshold", "2", "--out", str(tmp_path / "none")]) == 0
+    assert "uni6d predict: 0 detections (score >= 2) in 1 image\n" in capsys.readouterr().out
+    picture = torch.from_numpy(cv2.imread(str(tmp_path / "none" / "overlays" / "c.png"))[:, :, ::-1].copy())
+    assert picture.shape[0] > 48  # the title bar
+    assert (picture[:10] == 32).all(-1).sum() > 100  # the title bar's dark grey
+    plain = torch.from_numpy(rgb)
+    middle = picture[-48:][20:28]
+    assert not torch.equal(middle, plain[20:28])  # "no detections" written on the picture
+
+    assert main([*arguments, "--score-threshold", "0", "--out", str(tmp_path / "all")]) == 0
+    printed = capsys.readouterr().out
+    assert "uni6d predict: 4 detections (score >= 0) in 1 image\n" in printed
+    picture = cv2.imread(str(tmp_path / "all" / "overlays" / "c.png"))
+    assert picture.shape[0] > 48 + 20  # title above, legend below
+
+
+def test_version_option(capsys):
+    from uni6d_tv import __version__
+    from uni6d_tv.cli import main
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0 and capsys.readouterr().out == f"uni6d {__version__} (uni6d_tv)\n"
 
 
 # --- evaluation plumbing -----------------------------------------------------------------------

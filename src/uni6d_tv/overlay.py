@@ -38,6 +38,7 @@ __all__ = [
     "titled_panel",
     "side_by_side",
     "save_png",
+    "legend_bar",
 ]
 
 #: The 12 edges of a box whose corners come from :func:`box_corners`.
@@ -83,24 +84,39 @@ def _overlaps(a: Tuple[float, float, float, float], b: Tuple[float, float, float
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
+def _overlap_area(a: Tuple[float, float, float, float], b: Tuple[float, float, float, float]) -> float:
+    return max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+
+
 def _place_captions(
     boxes: Sequence[Sequence[float]], sizes: Sequence[Tuple[int, int]], width: int, height: int
 ) -> List[Tuple[float, float]]:
-    """Top-left corners of captions: above each box if free, else below it, else the first free
-    spot stepping down from the box's top; always inside the image, off the earlier captions
-    unless no spot in that column is free (then the last one tried)."""
+    """Top-left corners of captions, inside the image: above each box, else below it, else beside
+    it, else further up or down its column; of these the first that covers no detection's box
+    and no earlier caption, else the one covering the least box area (a caption hides a small
+    object before any other), an earlier caption least of all."""
     placed: List[Tuple[float, float, float, float]] = []
+    boxes = [tuple(float(c) for c in box) for box in boxes]
     corners = []
-    for (x1, y1, _, y2), (w, h) in zip(boxes, sizes):
-        x = float(min(max(x1, 0), max(width - w, 0)))
-        candidates = [y1 - h, y2] + [y1 + k * h for k in range(0, max(1, height // max(h, 1)))]
-        for y in candidates:
+    for (x1, y1, x2, y2), (w, h) in zip(boxes, sizes):
+        steps = range(1, max(1, height // max(h, 1)) + 1)
+        candidates = [(x1, y1 - h), (x1, y2), (x2, y1), (x1 - w, y1)]
+        candidates += [(x1, y) for k in steps for y in (y1 - h - k * h, y2 + k * h)]
+        best, best_cost = None, None
+        for x, y in candidates:
+            x = float(min(max(x, 0), max(width - w, 0)))
             y = float(min(max(y, 0), max(height - h, 0)))
             rect = (x, y, x + w, y + h)
-            if not any(_overlaps(rect, other) for other in placed):
+            cost = (
+                sum(_overlaps(rect, other) for other in placed),
+                sum(_overlap_area(rect, box) for box in boxes),
+            )
+            if best_cost is None or cost < best_cost:
+                best, best_cost = rect, cost
+            if cost == (0, 0.0):
                 break
-        placed.append(rect)
-        corners.append((x, y))
+        placed.append(best)
+        corners.append(best[:2])
     return corners
 
 
@@ -213,7 +229,7 @@ def draw_poses(
     colours = [class_colour(label) for label in labels]
     out = image.clone()
     if not labels:
-        return out
+        return _write_no_detections(out, score_threshold)
     if "masks" in prediction:
         masks = prediction["masks"].detach().cpu()[keep]
         masks = (masks[:, 0] if masks.ndim == 4 else masks) >= mask_threshold
@@ -256,6 +272,54 @@ def draw_poses(
         draw.rectangle((x, y, x + w - 1, y + h - 1), fill=colour)
         draw.text((x + 2, y + 1), text, fill=_text_colour(colour), font=font)
     return _from_pil(canvas)
+
+
+def _write_no_detections(image: Tensor, score_threshold: float) -> Tensor:
+    """``image`` with "no detections" written across its middle, on a dark band."""
+    font = _font(round(1.25 * caption_font_size(image.shape[-2])))
+    canvas = _to_pil(image)
+    draw = ImageDraw.Draw(canvas)
+    text = f"no detections (score >= {score_threshold:g})"
+    _, _, w, h = draw.textbbox((0, 0), text, font=font)
+    x, y = max(0, (image.shape[-1] - w) // 2), max(0, (image.shape[-2] - h) // 2)
+    draw.rectangle((x - 4, y - 3, x + w + 4, y + h + 5), fill=(32, 32, 32))
+    draw.text((x, y), text, fill=(255, 255, 255), font=font)
+    return _from_pil(canvas)
+
+
+def legend_bar(image: Tensor, labels: Sequence[int], *, class_names: Optional[Mapping[int, str]] = None) -> Tensor:
+    """``image`` with a white bar below it: a swatch of each class colour and the class's name.
+
+    Args:
+        image (Tensor): ``[3, H, W]`` uint8.
+        labels (sequence of int): the classes to list, in order (each once).
+        class_names (dict[int, str], optional): their names; default the label number.
+
+    Returns:
+        Tensor: ``[3, H + bar, W]`` uint8; ``image`` itself when ``labels`` is empty.
+    """
+    if image.dtype != torch.uint8 or image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"image must be a uint8 [3, H, W] tensor, got {image.dtype} {tuple(image.shape)}")
+    labels = list(dict.fromkeys(int(label) for label in labels))
+    if not labels:
+        return image
+    font = _font(caption_font_size(image.shape[-2]))
+    line = ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), "Ag", font=font)[3] + 6
+    entries, x, y, width = [], 6, 4, image.shape[-1]
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    for label in labels:
+        text = str((class_names or {}).get(label, label))
+        extent = line + measure.textbbox((0, 0), text, font=font)[2] + 12  # swatch, gap, text, gap
+        if x > 6 and x + extent > width:  # wrap onto a new line
+            x, y = 6, y + line
+        entries.append((label, text, x, y))
+        x += extent
+    bar = Image.new("RGB", (width, y + line + 4), (255, 255, 255))
+    draw = ImageDraw.Draw(bar)
+    for label, text, x, y in entries:
+        draw.rectangle((x, y + 2, x + line - 6, y + line - 4), fill=class_colour(label), outline=(0, 0, 0))
+        draw.text((x + line, y + 1), text, fill=(0, 0, 0), font=font)
+    return torch.cat([image, _from_pil(bar)], dim=1)
 
 
 def titled_panel(image: Tensor, title: str, *, font_size: Optional[int] = None) -> Tensor:

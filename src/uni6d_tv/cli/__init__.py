@@ -39,9 +39,12 @@ COMMAND_MODULES = (
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``uni6d`` parser with every command of ``COMMAND_MODULES``."""
+    from .. import __version__
+
     parser = argparse.ArgumentParser(
         prog="uni6d", description="Uni6D RGB-D 6D object pose estimation on torchvision."
     )
+    parser.add_argument("--version", action="version", version=f"uni6d {__version__} (uni6d_tv)")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMAND_MODULES:
         importlib.import_module(module).add_parser(subparsers)

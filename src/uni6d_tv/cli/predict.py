@@ -112,12 +112,17 @@ def _image_names(paths) -> list:
     return names
 
 
+def _count(number: int, noun: str) -> str:
+    """``"1 detection"``, ``"3 detections"``."""
+    return f"{number} {noun}{'' if number == 1 else 's'}"
+
+
 def run(args: argparse.Namespace) -> int:
     """Predict as the parsed arguments say."""
     from tqdm.auto import tqdm
 
     from ..engine.checkpoint import load_model
-    from ..overlay import draw_frame_poses, save_png
+    from ..overlay import draw_frame_poses, legend_bar, save_png, titled_panel
     from ..engine.predict import detection_records, predict, write_predictions
 
     out = output_folder(args.out, what="prediction output folder (--out)")
@@ -146,11 +151,15 @@ def run(args: argparse.Namespace) -> int:
                 class_names=class_names,
                 score_threshold=args.score_threshold,
             )
+            shown = prediction["labels"][prediction["scores"] >= args.score_threshold].tolist()
+            title = f"{name}: poses {model.pose_source}, score >= {args.score_threshold:g}"
+            picture = legend_bar(titled_panel(picture, title), sorted(set(shown)), class_names=class_names)
             overlays.mkdir(parents=True, exist_ok=True)
             save_png(picture, overlays / f"{name}.png")
     out.mkdir(parents=True, exist_ok=True)
     path = write_predictions(records, out / f"predictions.{args.format}", format=args.format)
-    print(f"uni6d predict: {len(records)} detections (score >= {args.score_threshold:g}) in {count} images")
+    print(f"uni6d predict: {_count(len(records), 'detection')} (score >= {args.score_threshold:g}) "
+          f"in {_count(count, 'image')}")  # fmt: skip
     print(f"  predictions: {path}")
     if args.overlay != "none":
         print(f"  overlays:    {overlays}/")
