@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from test_model import SCENE_A, SCENE_B, render_scene, small_model
-from uni6d_tv.export import DETECTION_OUTPUTS, TensorOutputs
+from uni6d_tv.export import ABC_POSE_OUTPUTS, DETECTION_OUTPUTS, TensorOutputs
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +81,13 @@ def test_onnxruntime_matches_eager_at_another_size(model, frames, tmp_path):
     path = export_onnx(model, tmp_path / "uni6d.onnx", example_frame=frames[0])
     for frame in frames:
         differences = compare_onnx(path, model, frame)
-        assert set(differences) == set(DETECTION_OUTPUTS)
+        assert set(differences) == set(DETECTION_OUTPUTS + ABC_POSE_OUTPUTS)
         assert differences["boxes"] < 1e-3 and differences["masks"] < 1e-3, differences
         assert max(differences[k] for k in ("scores", "rotations", "translations", "quaternions")) < 1e-5
+        # the abc poses of an untrained model hang on mask probabilities at the 0.5 threshold,
+        # where a last-bit difference moves a cell in or out: their parity is tested on true
+        # detections (test_abc_pose_recovers_the_true_pose_and_onnxruntime_matches_eager)
+        assert differences["pose_fallback_abc"] == 0
         assert differences["labels"] == 0
 
 
@@ -114,11 +118,70 @@ def test_onnxruntime_matches_eager_at_common_frame_sizes(exported_at_64x80, heig
     assert max(differences[k] for k in ("scores", "rotations", "translations", "quaternions")) < 1e-4, differences
 
 
+class _AbcPose(torch.nn.Module):
+    """:func:`abc_pose` of given detections, as a graph of tensors."""
+
+    def forward(self, frame, boxes, masks, obj_coords, rotations, translations):
+        from uni6d_tv.export import abc_pose
+
+        detections = dict(boxes=boxes, masks=masks, obj_coords=obj_coords, rotations=rotations, translations=translations)
+        return abc_pose(frame, detections)
+
+
+def _true_detections(scene, size, grid=14):
+    """A scene's frame and its ground truth as detections: pasted masks and object coordinates
+    sampled on each box's grid; the RT poses (the fallback) set to the identity at 1 m."""
+    from uni6d_tv.pose import sample_roi_grid
+
+    frame, target = render_scene(scene, height=size[0], width=size[1], focal=1.3 * size[1])
+    count = len(target["boxes"])
+    coords = sample_roi_grid(target["obj_coords"][None], torch.zeros(count, dtype=torch.int64), target["boxes"], grid)
+    return (frame.as_subclass(torch.Tensor), target["boxes"], target["masks"][:, None].float(), coords,
+            torch.eye(3).expand(count, 3, 3).contiguous(), torch.tensor([[0.0, 0.0, 1.0]]).expand(count, 3).contiguous()), target  # fmt: skip
+
+
+def test_abc_pose_recovers_the_true_pose_and_onnxruntime_matches_eager(tmp_path):
+    """The graph's abc fit at other frame sizes and detection counts; its parity with
+    fit_rigid_irls on the same correspondences is test_pose's."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    import onnxruntime
+
+    from test_pose import _angle_deg
+
+    inputs, _ = _true_detections(SCENE_B, (64, 80))
+    path = tmp_path / "abc.onnx"
+    names = ["frame", "boxes", "masks", "obj_coords", "rotations", "translations"]
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(_AbcPose(), inputs, str(path), dynamo=False, opset_version=17, input_names=names,
+                          output_names=["R", "t", "fallback"],
+                          dynamic_axes={"frame": {1: "h", 2: "w"}, "boxes": {0: "n"}, "masks": {0: "n", 2: "h", 3: "w"},
+                                        "obj_coords": {0: "n"}, "rotations": {0: "n"}, "translations": {0: "n"}})  # fmt: skip
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    for size in ((240, 320), (480, 640)):
+        inputs, target = _true_detections(SCENE_A, size)
+        with torch.no_grad():
+            R, t, fallback = _AbcPose()(*inputs)
+        assert not fallback.any() and len(R) == 2
+        assert _angle_deg(R, target["rotations"]).max() < 0.5
+        assert (t - target["translations"]).norm(dim=-1).max() < 1e-3
+        got = session.run(None, dict(zip(names, (x.numpy() for x in inputs))))
+        assert _angle_deg(torch.from_numpy(got[0]), R).max() < 0.01
+        assert (torch.from_numpy(got[1]) - t).norm(dim=-1).max() < 1e-5
+        assert torch.equal(torch.from_numpy(got[2]), fallback)
+    # too few masked cells: the RT pose, flagged
+    inputs[2].zero_()
+    R, t, fallback = _AbcPose()(*inputs)
+    assert fallback.all() and torch.equal(R, inputs[4]) and torch.equal(t, inputs[5])
+
+
 def test_obj_coords_are_an_output_when_the_model_returns_them(model, frames):
     model.return_obj_coords = True
     try:
         wrapper = TensorOutputs(model).eval()
-        assert wrapper.output_names == DETECTION_OUTPUTS + ("obj_coords",)
+        assert wrapper.output_names == DETECTION_OUTPUTS + ABC_POSE_OUTPUTS + ("obj_coords",)
+        assert TensorOutputs(model, abc_pose=False).output_names == DETECTION_OUTPUTS + ("obj_coords",)
         with torch.no_grad():
             outputs = dict(zip(wrapper.output_names, wrapper(frames[1])))
         assert outputs["obj_coords"].shape[:2] == (outputs["boxes"].shape[0], 3)
@@ -259,12 +322,15 @@ def test_export_command_writes_a_checked_onnx_file(checkpoint, tmp_path, capsys)
     assert out.is_file() and [p.name for p in tmp_path.iterdir()] == ["uni6d.onnx"]
     # checked at the traced size and at an inexact scale of it
     assert "traced at 48x64" in printed and "(48x64)" in printed and "(37x49)" in printed
-    assert printed.count("max |difference|") == 2 * len(DETECTION_OUTPUTS)
+    assert printed.count("max |difference|") == 2 * len(DETECTION_OUTPUTS + ABC_POSE_OUTPUTS)
     assert "> tolerance" not in printed and f"written to {out}" in printed
 
 
 def test_export_command_refuses_to_replace_a_file_without_overwrite(checkpoint, tmp_path, capsys):
     """0.6.0 replaced any existing --out (issue 23)."""
+    with pytest.raises(SystemExit, match="2"):
+        _export(checkpoint, tmp_path / "uni6d.onnx", "--atol", "-1")
+    assert "--atol must be a tolerance >= 0" in capsys.readouterr().err
     out = tmp_path / "uni6d.onnx"
     out.write_bytes(b"an earlier export")
     with pytest.raises(SystemExit) as refused:

@@ -15,6 +15,7 @@ from uni6d_tv.pose import (
     cube_rotations,
     depth_residual,
     fit_rigid,
+    fit_rigid_horn_irls,
     fit_rigid_irls,
     fit_rigid_ransac,
     icp,
@@ -104,6 +105,32 @@ def test_robust_fit_recovers_the_pose_with_30_percent_outliers(robust_fit):
     assert (fit.translations - t).norm(dim=-1).max() < 0.003
     # the outliers do move a plain least-squares fit
     assert rotation_error(plain.rotations, R).max() > 2 * angles.max()
+
+
+def _angle_deg(a, b):
+    """The rotation angle between rotations, ``2 asin(||A - B||_F / sqrt 8)`` (not flat near 0)."""
+    return torch.rad2deg(2 * torch.asin((a.double() - b.double()).flatten(1).norm(dim=-1) / 8**0.5))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_horn_fit_agrees_with_the_svd_fits(dtype):
+    """Horn's quaternion fit (ONNX operators only) matches Kabsch on noiseless data and
+    fit_rigid_irls, step for step, with noise, outliers, weights and unweighted points."""
+    obj, cam, R, t, g = correspondences(count=16, points=196, seed=3)
+    weights = torch.ones(obj.shape[:2], dtype=torch.float64)
+    exact = fit_rigid_horn_irls(obj.to(dtype), cam.to(dtype), weights.to(dtype), iterations=0)
+    assert _angle_deg(exact.rotations, R).max() < 1e-3 and (exact.translations.double() - t).norm(dim=-1).max() < 1e-6
+    obj, cam, _, _ = _with_outliers(fraction=0.25, seed=4)
+    weights = torch.rand(obj.shape[:2], generator=torch.Generator().manual_seed(5)).mul(2).floor().mul(torch.rand(obj.shape[:2]))
+    weights[0, 3:] = 0  # too few points: invalid in both
+    for iterations in (0, 3, 10):
+        args = (obj.to(dtype), cam.to(dtype), weights.to(dtype))
+        horn = fit_rigid_horn_irls(*args, iterations=iterations, scale=0.005, min_points=16)
+        svd = fit_rigid_irls(*args, iterations=iterations, scale=0.005, min_points=16)
+        assert horn.rotations.dtype == dtype and torch.equal(horn.valid, svd.valid) and not horn.valid[0]
+        assert _angle_deg(horn.rotations, svd.rotations).max() < 0.1
+        assert (horn.translations - svd.translations).norm(dim=-1).max() < 5e-4
+        assert torch.allclose(torch.linalg.det(horn.rotations.double()), torch.ones(len(obj), dtype=torch.float64))
 
 
 def test_ransac_is_repeatable_with_a_seeded_generator():
@@ -219,6 +246,8 @@ def test_sample_roi_grid_takes_the_nearest_pixel_of_each_cell_centre():
         lambda: fit_rigid(torch.zeros(2, 5, 3), torch.zeros(2, 5, 3), torch.ones(2, 4)),
         lambda: fit_rigid(torch.zeros(5, 3), torch.zeros(5, 3), torch.ones(5)),
         lambda: fit_rigid(torch.zeros(1, 5, 3), torch.zeros(1, 5, 3), torch.ones(1, 5), min_points=2),
+        lambda: fit_rigid_horn_irls(torch.zeros(2, 5, 3), torch.zeros(2, 5, 3), torch.ones(2, 4)),
+        lambda: fit_rigid_horn_irls(torch.zeros(1, 5, 3), torch.zeros(1, 5, 3), torch.ones(1, 5), squarings=0),
         lambda: icp(torch.zeros(2, 5, 3), torch.zeros(2, 4, 3), torch.ones(2, 4), torch.eye(3)[None], torch.zeros(1, 3)),
     ],
 )

@@ -25,7 +25,7 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .geometry import transform_points
+from .geometry import quaternion_to_rotation_matrix, transform_points
 
 __all__ = [
     "POSE_SOURCES",
@@ -41,6 +41,7 @@ __all__ = [
     "depth_residual",
     "correspondence_residual",
     "pose_score",
+    "fit_rigid_horn_irls",
 ]
 
 #: Where Uni6D's inference pose comes from: the RT head ("rt", the paper's, no
@@ -634,3 +635,97 @@ def icp_search(
         model_points, observed, weights, R, t, obj_points=obj_points, correspondence_weight=correspondence_weight, keep=keep
     )
     return RigidFit(R, t, refined.valid), scores
+
+
+def fit_rigid_horn_irls(
+    obj_points: Tensor,
+    cam_points: Tensor,
+    weights: Tensor,
+    *,
+    iterations: int = 10,
+    scale: float = 0.01,
+    squarings: int = 24,
+    min_points: int = 3,
+) -> RigidFit:
+    """:func:`fit_rigid_irls` with operators that ONNX has: Horn's quaternion method, no SVD.
+
+    The same Cauchy re-weighting as :func:`fit_rigid_irls` (the same weights, scale and lower
+    median of the counted residuals), but each weighted fit takes the rotation from the
+    eigenvector of the largest eigenvalue of Horn's symmetric 4x4 matrix (Horn, JOSA A 1987),
+    found by ``squarings`` repeated squarings of that matrix shifted to be positive
+    semi-definite: power iteration with ``2**squarings`` steps in fixed work. The median is a
+    sort and a gather. Tracing (``torch.jit.trace``, ``torch.onnx.export``) records a graph
+    without data-dependent control flow; eager, it agrees with :func:`fit_rigid_irls` up to
+    rounding unless the two largest eigenvalues (nearly) tie, where the rotation is ambiguous.
+
+    Convention: see the module docstring (``x_cam = R x_obj + t``, metres); the quaternion
+    is ``(w, x, y, z)``.
+
+    Args:
+        obj_points (Tensor): ``[K, N, 3]`` object-frame points.
+        cam_points (Tensor): ``[K, N, 3]`` their camera-frame correspondences.
+        weights (Tensor): ``[K, N]`` non-negative prior weights.
+        iterations (int): re-weighting steps.
+        scale (float): the smallest residual scale, metres.
+        squarings (int): squarings of Horn's matrix per fit.
+        min_points (int): a fit with fewer points of positive weight is not valid.
+
+    Returns:
+        RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` (the dtype of
+        ``obj_points``) and ``valid [K]``.
+    """
+    _check_correspondences(obj_points, cam_points, weights)
+    _check_min_points(min_points)
+    if iterations < 0 or not scale > 0 or squarings < 1:
+        raise ValueError(
+            f"iterations must be >= 0, scale > 0 metres and squarings >= 1, got {iterations}, {scale} and {squarings}"
+        )
+    obj, cam, prior = obj_points.to(_FIT_DTYPE), cam_points.to(_FIT_DTYPE), weights.to(_FIT_DTYPE)
+    counted = prior > 0
+    count = counted.sum(dim=-1)
+    pose = _horn(obj, cam, prior, squarings)
+    for _ in range(iterations):
+        residual = _residuals(pose, obj, cam)
+        # the lower median of the counted residuals (torch.nanmedian's), by a sort: uncounted
+        # residuals sort last as +inf
+        ordered = torch.where(counted, residual, torch.full_like(residual, float("inf"))).sort(dim=-1).values
+        middle = ((count - 1).clamp_min(0) // 2)[:, None]
+        spread = torch.where(count > 0, ordered.gather(-1, middle)[:, 0], torch.full_like(ordered[:, 0], scale))
+        spread = (1.4826 * spread).clamp_min(scale)
+        pose = _horn(obj, cam, prior / (1 + (residual / spread[:, None]).square()), squarings)
+    return _result(pose, count >= min_points, obj_points.dtype)
+
+
+def _horn(obj_points: Tensor, cam_points: Tensor, weights: Tensor, squarings: int) -> Tensor:
+    """``R``, ``t`` as one ``[K, 3, 4]`` tensor minimising ``sum w ||R o + t - c||^2``, by Horn's
+    quaternion method with the top eigenvector found by repeated squaring."""
+    total = weights.sum(dim=-1, keepdim=True).clamp_min(1e-12)
+    w = (weights / total)[..., None]
+    obj_mean = (w * obj_points).sum(dim=-2)
+    cam_mean = (w * cam_points).sum(dim=-2)
+    # S[a, b] = sum_n w_n (o_n - o_mean)[a] (c_n - c_mean)[b]
+    S = ((obj_points - obj_mean[:, None]) * w).transpose(-1, -2) @ (cam_points - cam_mean[:, None])
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = (row.unbind(-1) for row in S.unbind(-2))
+    horn = torch.stack(
+        (
+            sxx + syy + szz, syz - szy, szx - sxz, sxy - syx,
+            syz - szy, sxx - syy - szz, sxy + syx, szx + sxz,
+            szx - sxz, sxy + syx, syy - sxx - szz, syz + szy,
+            sxy - syx, szx + sxz, syz + szy, szz - sxx - syy,
+        ),
+        dim=-1,
+    ).reshape(-1, 4, 4)  # fmt: skip
+    # shifted by its Frobenius norm (at least its spectral radius), the matrix is positive
+    # semi-definite with the same top eigenvector; each squaring, rescaled, doubles the power
+    eye = torch.eye(4, dtype=horn.dtype, device=horn.device)
+    power = horn + horn.flatten(1).norm(dim=-1)[:, None, None] * eye
+    for _ in range(squarings):
+        power = power @ power
+        power = power / power.flatten(1).norm(dim=-1).clamp_min(1e-300)[:, None, None]
+    # power ~ v v^T: its column of largest norm is the eigenvector v, up to sign
+    column = power.norm(dim=-2).argmax(dim=-1)
+    quaternion = power.gather(-1, column[:, None, None].expand(-1, 4, 1))[..., 0]
+    R = quaternion_to_rotation_matrix(quaternion)
+    t = cam_mean - (R @ obj_mean[..., None])[..., 0]
+    return torch.cat((R, t[..., None]), dim=-1)
+

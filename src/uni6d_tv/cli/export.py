@@ -23,7 +23,8 @@ examples:
 
 Traces the model on a synthetic --size frame and builds one graph for frames of any size:
 input "frame" [8, H, W] (an encode_rgbd frame), outputs boxes, labels, scores, masks,
-rotations, translations, quaternions (and obj_coords if the model returns them), each with a
+rotations, translations, quaternions (the RT head's pose), rotations_abc, translations_abc,
+pose_fallback_abc (the abc fit's pose) and obj_coords if the model returns them, each with a
 dynamic number of detections. Thresholds and resize sizes are those of the checkpoint.
 It then runs the graph in onnxruntime and the model eagerly on a synthetic frame at --size
 (your frames' size), on one of another size, and on the first image of --data when given,
@@ -50,9 +51,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="height and width of the synthetic frame traced (default 480 640)")
     parser.add_argument("--opset", type=positive_int, default=17, help="ONNX opset version (default 17)")
     parser.add_argument("--atol", type=finite_float, default=None,
-                        help="one tolerance for every output instead of the defaults (boxes 0.5 px, labels 0, "
-                             "scores 1e-3, masks 1e-2, rotation and quaternion entries 1e-3, translations "
-                             "5e-4 m): an output differing from eager by more fails the export (status 1)")
+                        help="one tolerance for every output instead of the defaults (boxes 0.5 px, labels and "
+                             "fallbacks 0, scores 1e-3, masks 1e-2, rotation and quaternion entries 1e-3, "
+                             "translations 5e-4 m): an output differing from eager by more fails the export (status 1)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out file (never the checkpoint itself)")
     data = parser.add_argument_group("the frame compared: the first image of --data (default a synthetic frame)")
@@ -113,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
         import onnx  # noqa: F401 - torch.onnx.export needs it
     except ImportError as exc:
         raise ImportError("uni6d export --format onnx needs onnx and onnxruntime: pip install uni6d-tv[export]") from exc
+    if args.atol is not None and args.atol < 0:
+        raise ValueError(f"--atol must be a tolerance >= 0, got {args.atol:g}")
     out = Path(args.out).expanduser()
     _refuse_to_replace(out, Path(args.checkpoint).expanduser(), overwrite=args.overwrite)
     output_folder(str(out.parent), what="folder of the export file (--out)")
