@@ -31,7 +31,15 @@ from typing import Dict, Iterator, Tuple, Union
 import torch
 from torch import nn, Tensor
 
-__all__ = ["DETECTION_OUTPUTS", "ABC_POSE_OUTPUTS", "EXPORT_TOLERANCES", "TensorOutputs", "abc_pose", "export_onnx", "compare_onnx"]
+__all__ = [
+    "DETECTION_OUTPUTS",
+    "ABC_POSE_OUTPUTS",
+    "EXPORT_TOLERANCES",
+    "TensorOutputs",
+    "abc_pose",
+    "export_onnx",
+    "compare_onnx",
+]
 
 #: The per-detection outputs of every Uni6D model, in the order :class:`TensorOutputs` returns them.
 DETECTION_OUTPUTS = ("boxes", "labels", "scores", "masks", "rotations", "translations", "quaternions")

@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "uni6d_tv.cli.score",
     "uni6d_tv.cli.predict",
     "uni6d_tv.cli.export",
+    "uni6d_tv.cli.check",
     "uni6d_tv.cli.demo",
 )
 

@@ -68,7 +68,9 @@ def run(args: argparse.Namespace) -> int:
     if targets_file == "auto" and beside_results.is_file():
         targets_file = beside_results
         print(f"uni6d score: targets from {beside_results} (beside --results)")
-    images, models, models_name = open_bop_split(args.data, args.split, targets_file=targets_file, models_dir=args.models_dir)
+    images, models, models_name = open_bop_split(
+        args.data, args.split, targets_file=targets_file, models_dir=args.models_dir
+    )
     estimated = {(e.scene_id, e.im_id) for e in estimates}
     missed = [im for im in images if (im.scene_id, im.im_id) not in estimated]
     if missed:

@@ -123,7 +123,9 @@ def check_images(images: Any, *, channels: ChannelConfig, dtype: Optional[torch.
             # torch.export and dynamo cannot branch on a frame's values: the check becomes an
             # assertion of the captured graph, whose message cannot quote the values
             torch._check_tensor_all_with(
-                ValueError, within, lambda: f"images[{index}] holds values outside an encode_rgbd frame's bounds ({_FRAME_VALUES})"
+                ValueError,
+                within,
+                lambda: f"images[{index}] holds values outside an encode_rgbd frame's bounds ({_FRAME_VALUES})",
             )
         elif not within.all():
             channel = int((~within).nonzero()[0])
