@@ -25,6 +25,7 @@ from uni6d_tv.overlay import (
     intrinsics_from_frame,
     legend_bar,
     side_by_side,
+    title_font_size,
     titled_panel,
 )
 from uni6d_tv.overlay import _place_captions
@@ -268,6 +269,18 @@ def test_predict_overlays_carry_a_title_and_say_when_nothing_is_detected(tmp_pat
     assert "uni6d predict: 4 detections (score >= 0) in 1 image\n" in printed
     picture = cv2.imread(str(tmp_path / "all" / "overlays" / "c.png"))
     assert picture.shape[0] > 48 + 20  # title above, legend below
+
+
+def test_a_long_title_shrinks_to_fit_a_small_picture():
+    from PIL import Image, ImageDraw
+
+    from uni6d_tv.overlay import _font
+
+    title = "000000_000000: poses abc+icp, score >= 0.5"
+    assert title_font_size(title, 2000, largest=18) == 18
+    size = title_font_size(title, 192, largest=18)
+    assert 8 <= size < 18
+    assert ImageDraw.Draw(Image.new("RGB", (1, 1))).textbbox((0, 0), title, font=_font(size))[2] + 12 <= 192
 
 
 def test_version_option(capsys):

@@ -39,6 +39,7 @@ __all__ = [
     "side_by_side",
     "save_png",
     "legend_bar",
+    "title_font_size",
 ]
 
 #: The 12 edges of a box whose corners come from :func:`box_corners`.
@@ -320,6 +321,15 @@ def legend_bar(image: Tensor, labels: Sequence[int], *, class_names: Optional[Ma
         draw.rectangle((x, y + 2, x + line - 6, y + line - 4), fill=class_colour(label), outline=(0, 0, 0))
         draw.text((x + line, y + 1), text, fill=(0, 0, 0), font=font)
     return torch.cat([image, _from_pil(bar)], dim=1)
+
+
+def title_font_size(title: str, width: int, *, largest: int) -> int:
+    """The largest font size up to ``largest`` (at least 8) at which ``title`` fits ``width`` pixels."""
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    size = largest
+    while size > 8 and measure.textbbox((0, 0), title, font=_font(size))[2] + 12 > width:
+        size -= 1
+    return size
 
 
 def titled_panel(image: Tensor, title: str, *, font_size: Optional[int] = None) -> Tensor:

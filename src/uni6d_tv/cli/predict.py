@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
     from ..engine.checkpoint import load_model
-    from ..overlay import draw_frame_poses, legend_bar, save_png, titled_panel
+    from ..overlay import caption_font_size, draw_frame_poses, legend_bar, save_png, title_font_size, titled_panel
     from ..engine.predict import detection_records, predict, write_predictions
 
     out = output_folder(args.out, what="prediction output folder (--out)")
@@ -153,7 +153,10 @@ def run(args: argparse.Namespace) -> int:
             )
             shown = prediction["labels"][prediction["scores"] >= args.score_threshold].tolist()
             title = f"{name}: poses {model.pose_source}, score >= {args.score_threshold:g}"
-            picture = legend_bar(titled_panel(picture, title), sorted(set(shown)), class_names=class_names)
+            # the title shrinks to the picture's width (small frames), down to a legible size
+            size = title_font_size(title, picture.shape[-1], largest=round(1.25 * caption_font_size(picture.shape[-2])))
+            picture = titled_panel(picture, title, font_size=size)
+            picture = legend_bar(picture, sorted(set(shown)), class_names=class_names)
             overlays.mkdir(parents=True, exist_ok=True)
             save_png(picture, overlays / f"{name}.png")
     out.mkdir(parents=True, exist_ok=True)
