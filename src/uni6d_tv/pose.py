@@ -33,7 +33,7 @@ from typing import NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .geometry import transform_points
+from .geometry import quaternion_to_rotation_matrix, transform_points
 
 __all__ = [
     "RigidFit",
@@ -50,9 +50,11 @@ __all__ = [
     "ObservedPoints",
     "Correspondences",
     "sample_box_points",
+    "pasted_mask_values",
     "distinct_pixel_count",
     "visible_model_points",
     "refine_on_depth",
+    "fit_rigid_horn_irls",
 ]
 
 # fits in float64: a 3x3 SVD is cheap, and float32 covariances of points a few centimetres
@@ -104,6 +106,9 @@ def _check_correspondences(obj_points: Tensor, cam_points: Tensor, weights: Tens
         )
     if weights.shape != obj_points.shape[:2]:
         raise ValueError(f"weights must be [K, N] = {tuple(obj_points.shape[:2])}, got {tuple(weights.shape)}")
+    if torch.jit.is_tracing() or torch.compiler.is_compiling():
+        # a traced graph (fit_rigid_horn_irls in ONNX) keeps no data-dependent checks
+        return obj_points, cam_points, weights
     _check_weights(weights)
     weights, obj_points, cam_points = _finite_rows(weights.to(obj_points.dtype), obj_points, cam_points)
     return obj_points, cam_points, weights
@@ -670,6 +675,52 @@ def _lattice(boxes: Tensor, num_points: int) -> Tuple[Tensor, Tensor, Tensor]:
     return u, v, used
 
 
+def pasted_mask_values(mask_probs: Tensor, boxes: Tensor, rows: Tensor, cols: Tensor) -> Tensor:
+    """``[K, N]`` the probabilities that torchvision's ``paste_masks_in_image`` would give the
+    pixels ``(rows, cols)`` of each detection, without pasting whole images.
+
+    As torchvision does: the ``M x M`` mask is padded by one zero cell, its box widened to
+    match and cut to whole pixels, and the padded mask resized bilinearly (``align_corners=False``)
+    onto that box; pixels outside it get 0.
+
+    Args:
+        mask_probs (Tensor): ``[K, M, M]`` box-local mask probabilities.
+        boxes (Tensor): ``[K, 4]`` ``(x1, y1, x2, y2)``, pixels.
+        rows (Tensor): ``[K, N]`` int64 pixel rows ``v``.
+        cols (Tensor): ``[K, N]`` int64 pixel columns ``u``.
+
+    Returns:
+        Tensor: ``[K, N]`` in the dtype of ``mask_probs``.
+    """
+    size = mask_probs.shape[-1]
+    padded = torch.nn.functional.pad(mask_probs, (1, 1, 1, 1))
+    scale = float(size + 2) / size
+    centre = (boxes[:, :2] + boxes[:, 2:]) * 0.5
+    half = (boxes[:, 2:] - boxes[:, :2]) * 0.5 * scale
+    corner_low, corner_high = (centre - half).to(torch.int64), (centre + half).to(torch.int64)
+    extent = (corner_high - corner_low + 1).clamp_min(1)  # [K, 2] (w, h) in whole pixels
+
+    def axis(pixel: Tensor, k: int) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+        offset = pixel - corner_low[:, k : k + 1]
+        inside = (offset >= 0) & (offset < extent[:, k : k + 1])
+        ratio = (size + 2) / extent[:, k : k + 1].to(mask_probs.dtype)
+        source = ((offset.to(mask_probs.dtype) + 0.5) * ratio - 0.5).clamp_min(0)
+        low = source.floor().long().clamp(max=size + 1)
+        return low, (low + 1).clamp(max=size + 1), source - low, inside
+
+    x0, x1, fx, inside_x = axis(cols, 0)
+    y0, y1, fy, inside_y = axis(rows, 1)
+    flat = padded.flatten(1)
+    side = size + 2
+
+    def at(y: Tensor, x: Tensor) -> Tensor:
+        return flat.gather(1, y * side + x)
+
+    top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
+    bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
+    return (top * (1 - fy) + bottom * fy) * (inside_x & inside_y)
+
+
 def sample_box_points(
     camera_points: Tensor,
     mask_probs: Tensor,
@@ -684,8 +735,8 @@ def sample_box_points(
     """Observed points of each detection: an even lattice of its box at full resolution.
 
     Each lattice cell takes the pixel it falls in. A point's weight is the detection's mask
-    probability there, interpolated as torchvision pastes masks (bilinear over the box, zero
-    beyond it), where that reaches ``mask_threshold``, times valid depth. Its normal is the
+    probability there, as torchvision pastes masks (:func:`pasted_mask_values`), where that
+    reaches ``mask_threshold``, times valid depth. Its normal is the
     cross product of the points ``normal_step`` pixels to either side along the row and the
     column, turned to face the camera. A point whose surface is steeper than ``max_slope``
     degrees to the viewing ray by those neighbours is dropped: that is a depth edge, where
@@ -742,12 +793,7 @@ def sample_box_points(
     limit = math.tan(math.radians(max_slope)) * centre[..., 2] * spread
     jump = (depths[1:] - depths[:1]).abs().amax(dim=0)
     smooth = jump <= limit
-    # box-local mask coordinates of each pixel's centre, for grid_sample's align_corners=False
-    x1, y1, x2, y2 = boxes.to(torch.float64).unbind(-1)
-    gx = 2 * (col + 0.5 - x1[:, None]) / (x2 - x1).clamp_min(1e-6)[:, None] - 1
-    gy = 2 * (row + 0.5 - y1[:, None]) / (y2 - y1).clamp_min(1e-6)[:, None] - 1
-    grid = torch.stack((gx, gy), dim=-1)[:, None].to(mask_probs.dtype)  # [K, 1, N, 2]
-    prob = torch.nn.functional.grid_sample(mask_probs[:, None], grid, mode="bilinear", align_corners=False)[:, 0, 0]
+    prob = pasted_mask_values(mask_probs, boxes, row, col)
     inside = (col >= 0) & used
     weights = prob * (prob >= mask_threshold) * (measured & smooth & inside)
     pixels = torch.where(used, row * width + col, torch.full_like(row, -1))
@@ -1103,3 +1149,97 @@ def refine_on_depth(
     R = torch.where(valid[:, None, None], R, rotations.to(work))
     t = torch.where(valid[:, None], t, translations.to(work))
     return RigidFit(R.to(dtype), t.to(translations.dtype), valid)
+
+
+def fit_rigid_horn_irls(
+    obj_points: Tensor,
+    cam_points: Tensor,
+    weights: Tensor,
+    *,
+    iterations: int = 10,
+    scale: float = 0.01,
+    squarings: int = 24,
+    min_points: int = 3,
+) -> RigidFit:
+    """:func:`fit_rigid_irls` with operators that ONNX has: Horn's quaternion method, no SVD.
+
+    The same Cauchy re-weighting as :func:`fit_rigid_irls` (the same weights, scale and lower
+    median of the counted residuals), but each weighted fit takes the rotation from the
+    eigenvector of the largest eigenvalue of Horn's symmetric 4x4 matrix (Horn, JOSA A 1987),
+    found by ``squarings`` repeated squarings of that matrix shifted to be positive
+    semi-definite: power iteration with ``2**squarings`` steps in fixed work. The median is a
+    sort and a gather. Tracing (``torch.jit.trace``, ``torch.onnx.export``) records a graph
+    without data-dependent control flow; eager, it agrees with :func:`fit_rigid_irls` up to
+    rounding unless the two largest eigenvalues (nearly) tie, where the rotation is ambiguous.
+
+    Convention: see the module docstring (``x_cam = R x_obj + t``, metres); the quaternion
+    is ``(w, x, y, z)``.
+
+    Args:
+        obj_points (Tensor): ``[K, N, 3]`` object-frame points.
+        cam_points (Tensor): ``[K, N, 3]`` their camera-frame correspondences.
+        weights (Tensor): ``[K, N]`` non-negative prior weights.
+        iterations (int): re-weighting steps.
+        scale (float): the smallest residual scale, metres.
+        squarings (int): squarings of Horn's matrix per fit.
+        min_points (int): a fit with fewer points of positive weight is not valid.
+
+    Returns:
+        RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` (the dtype of
+        ``obj_points``) and ``valid [K]``.
+    """
+    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
+    _check_min_points(min_points)
+    if iterations < 0 or not scale > 0 or squarings < 1:
+        raise ValueError(
+            f"iterations must be >= 0, scale > 0 metres and squarings >= 1, got {iterations}, {scale} and {squarings}"
+        )
+    obj, cam, prior = obj_points.to(_FIT_DTYPE), cam_points.to(_FIT_DTYPE), weights.to(_FIT_DTYPE)
+    counted = prior > 0
+    count = counted.sum(dim=-1)
+    pose = _horn(obj, cam, prior, squarings)
+    for _ in range(iterations):
+        residual = _residuals(pose, obj, cam)
+        # the lower median of the counted residuals (torch.nanmedian's), by a sort: uncounted
+        # residuals sort last as +inf
+        ordered = torch.where(counted, residual, torch.full_like(residual, float("inf"))).sort(dim=-1).values
+        middle = ((count - 1).clamp_min(0) // 2)[:, None]
+        spread = torch.where(count > 0, ordered.gather(-1, middle)[:, 0], torch.full_like(ordered[:, 0], scale))
+        spread = (1.4826 * spread).clamp_min(scale)
+        pose = _horn(obj, cam, prior / (1 + (residual / spread[:, None]).square()), squarings)
+    return _result(pose, count >= min_points, obj_points.dtype)
+
+
+def _horn(obj_points: Tensor, cam_points: Tensor, weights: Tensor, squarings: int) -> Tensor:
+    """``R``, ``t`` as one ``[K, 3, 4]`` tensor minimising ``sum w ||R o + t - c||^2``, by Horn's
+    quaternion method with the top eigenvector found by repeated squaring."""
+    total = weights.sum(dim=-1, keepdim=True)
+    w = (weights / torch.where(total > 0, total, torch.ones_like(total)))[..., None]
+    obj_mean = (w * obj_points).sum(dim=-2)
+    cam_mean = (w * cam_points).sum(dim=-2)
+    # S[a, b] = sum_n w_n (o_n - o_mean)[a] (c_n - c_mean)[b]
+    S = ((obj_points - obj_mean[:, None]) * w).transpose(-1, -2) @ (cam_points - cam_mean[:, None])
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = (row.unbind(-1) for row in S.unbind(-2))
+    horn = torch.stack(
+        (
+            sxx + syy + szz, syz - szy, szx - sxz, sxy - syx,
+            syz - szy, sxx - syy - szz, sxy + syx, szx + sxz,
+            szx - sxz, sxy + syx, syy - sxx - szz, syz + szy,
+            sxy - syx, szx + sxz, syz + szy, szz - sxx - syy,
+        ),
+        dim=-1,
+    ).reshape(-1, 4, 4)  # fmt: skip
+    # shifted by its Frobenius norm (at least its spectral radius), the matrix is positive
+    # semi-definite with the same top eigenvector; each squaring, rescaled, doubles the power
+    eye = torch.eye(4, dtype=horn.dtype, device=horn.device)
+    power = horn + horn.flatten(1).norm(dim=-1)[:, None, None] * eye
+    for _ in range(squarings):
+        power = power @ power
+        power = power / power.flatten(1).norm(dim=-1).clamp_min(1e-300)[:, None, None]
+    # power ~ v v^T: its column of largest norm is the eigenvector v, up to sign
+    column = power.norm(dim=-2).argmax(dim=-1)
+    quaternion = power.gather(-1, column[:, None, None].expand(-1, 4, 1))[..., 0]
+    R = quaternion_to_rotation_matrix(quaternion)
+    t = cam_mean - (R @ obj_mean[..., None])[..., 0]
+    return torch.cat((R, t[..., None]), dim=-1)
+

@@ -58,8 +58,8 @@ __all__ = [
 # a rigid fit from fewer distinct pixels is noise, not a pose
 MIN_FIT_PIXELS = 16
 MASK_THRESHOLD = 0.5
-_IRLS_ITERATIONS = 10
-_IRLS_SCALE_M = 0.005
+IRLS_ITERATIONS = 10
+IRLS_SCALE_M = 0.005
 # auto's search and score: a few coarse steps from each quarter turn, and a small weight on the
 # abc correspondences, which tell apart the rotations under which a shape's depth looks the same
 _SEARCH_COARSE_ITERATIONS = 5
@@ -142,7 +142,7 @@ class ABCSource(PoseSource):
 
     def __call__(self, inputs: PoseInputs, estimates: Dict[str, PoseEstimate]) -> PoseEstimate:
         obj, cam, weights = inputs.correspondences
-        fit = fit_rigid_irls(obj, cam, weights, iterations=_IRLS_ITERATIONS, scale=_IRLS_SCALE_M, min_points=3)
+        fit = fit_rigid_irls(obj, cam, weights, iterations=IRLS_ITERATIONS, scale=IRLS_SCALE_M, min_points=3)
         fitted = fit.valid & (distinct_pixel_count(inputs.grid_pixels, weights) >= MIN_FIT_PIXELS)
         rt = estimates["rt"]
         R = torch.where(fitted[:, None, None], fit.rotations, rt.rotations)

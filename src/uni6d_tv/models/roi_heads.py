@@ -25,7 +25,7 @@ from ..geometry import (
     rotation_matrix_to_quaternion,
     transform_points,
 )
-from ..pose import Correspondences, roi_grid_pixels, sample_roi_grid
+from ..pose import Correspondences, pasted_mask_values, roi_grid_pixels, sample_roi_grid
 from .pose_sources import (
     DEFAULT_POSE_SOURCE,
     MASK_THRESHOLD,
@@ -555,13 +555,15 @@ class Uni6DRoIHeads(RoIHeads):
         labels = torch.cat(rois.labels)
         correspondences, grid_pixels = None, None
         if coords is not None:
-            # the abc head's grid: the mask probabilities averaged onto it, the camera points at its cells
+            # the abc head's grid: the camera points at its cells' nearest pixels, and the mask
+            # probabilities there as the pasted masks have them (what an exported graph reads)
             grid_size = coords.shape[-1]
+            width = camera_points.shape[-1]
             grid = sample_roi_grid(camera_points, image_index, boxes, grid_size).flatten(2).transpose(1, 2)
-            grid_prob = F.adaptive_avg_pool2d(mask_probs[:, None], grid_size).flatten(1)
+            grid_pixels = roi_grid_pixels(boxes, grid_size, camera_points.shape[-2:])
+            grid_prob = pasted_mask_values(mask_probs, boxes, grid_pixels // width, grid_pixels % width)
             weights = grid_prob * (grid_prob >= MASK_THRESHOLD) * (grid[..., 2] > 0)
             correspondences = Correspondences(coords.flatten(2).transpose(1, 2), grid, weights)
-            grid_pixels = roi_grid_pixels(boxes, grid_size, camera_points.shape[-2:])
         return PoseInputs(
             rt_rotations=rt[0],
             rt_translations=rt[1],
