@@ -12,7 +12,7 @@ a random direction (seeded), then refined by:
 - ``naive ICP``: plain trimmed point-to-point ICP of 2000 random masked depth pixels, 30
   iterations, keep 0.9.
 
-All use 500 model points per object; the errors are ADD, and ADD-S for the five YCB-Video
+All run in float32, as the model does, and use 500 model points per object; the errors are ADD, and ADD-S for the five YCB-Video
 symmetric objects, on the dataset's evaluation points (``points.xyz``). Printed per start and
 method: the median error, the share under 1 cm and under 2 mm, and milliseconds per detection
 (each frame's detections batched, median over frames).
@@ -124,7 +124,10 @@ def main(argv=None) -> None:
         path = models_dir / name / "points.xyz"
         if path.is_file():
             eval_points[label] = torch.from_numpy(np.loadtxt(path, dtype=np.float32))
+    # the perturbations and the naive ICP's pixel draws from their own generators, so that every
+    # method refines the same starts
     generator = torch.Generator().manual_seed(args.seed)
+    pixel_generator = torch.Generator().manual_seed(args.seed + 1)
     errors = {(s, m): [] for s in STARTS for m in METHODS}
     times = {(s, m): [] for s in STARTS for m in METHODS}
     frames_used = 0
@@ -135,20 +138,20 @@ def main(argv=None) -> None:
             points = frame_points(frame)[None]
             labels = target["labels"].repeat(args.trials)
             masks = target["masks"].bool().repeat(args.trials, 1, 1)
-            R_gt = target["rotations"].repeat(args.trials, 1, 1).double()
-            t_gt = target["translations"].repeat(args.trials, 1).double()
+            R_gt = target["rotations"].repeat(args.trials, 1, 1)
+            t_gt = target["translations"].repeat(args.trials, 1)
             boxes = mask_boxes(masks)
             mask_probs = project_masks_on_boxes(masks.float(), boxes, torch.arange(masks.shape[0]), 28)
-            model = model_points[labels].double()
+            model = model_points[labels]
             for start in STARTS:
                 R0, t0 = perturb(R_gt, t_gt, *start, generator)
                 runs = {
                     "refine_on_depth": lambda: refine_on_depth(
-                        model.to(device), points.double().to(device), mask_probs.double().to(device), boxes.double().to(device),
+                        model.to(device), points.to(device), mask_probs.to(device), boxes.to(device),
                         torch.zeros(len(labels), dtype=torch.int64, device=device), R0.to(device), t0.to(device),
                     ),
-                    "grid path": lambda: grid_path(model, points.double(), mask_probs.double(), boxes.double(), R0, t0),
-                    "naive ICP": lambda: naive_icp(model, points.double(), masks, R0, t0, generator),
+                    "grid path": lambda: grid_path(model, points, mask_probs, boxes, R0, t0),
+                    "naive ICP": lambda: naive_icp(model, points, masks, R0, t0, pixel_generator),
                 }
                 for method, run in runs.items():
                     synchronize(device)
@@ -158,8 +161,8 @@ def main(argv=None) -> None:
                     times[start, method].append(1000 * (time.perf_counter() - begin) / len(labels))
                     for k, label in enumerate(labels.tolist()):
                         err = add_or_add_s_error(
-                            fit.rotations[k : k + 1].cpu().float(), fit.translations[k : k + 1].cpu().float(),
-                            R_gt[k : k + 1].float(), t_gt[k : k + 1].float(), eval_points[label][None],
+                            fit.rotations[k : k + 1].cpu(), fit.translations[k : k + 1].cpu(),
+                            R_gt[k : k + 1], t_gt[k : k + 1], eval_points[label][None],
                             label in YCBV_SYMMETRIC_IDS,
                         )  # fmt: skip
                         errors[start, method].append(float(err))

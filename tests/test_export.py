@@ -370,3 +370,33 @@ def test_a_failed_export_check_writes_nothing(checkpoint, tmp_path, capsys, monk
     out.write_bytes(b"an earlier export")
     assert _export(checkpoint, out, "--overwrite") == 1
     assert out.read_bytes() == b"an earlier export" and [p.name for p in tmp_path.iterdir()] == ["uni6d.onnx"]
+
+
+def test_the_exported_abc_pose_is_the_eager_abc_source(model, frames):
+    """export.abc_pose on the model's outputs gives what the model's own "abc" source gives:
+    the same grid, the same mask weights (as the pasted masks have them), the same fallback."""
+    from uni6d_tv.export import abc_pose
+    from test_pose import _angle_deg
+
+    saved = (model.pose_source, model.return_obj_coords)
+    model.pose_source, model.return_obj_coords = "abc", True
+    try:
+        with torch.no_grad():
+            outputs = model(list(frames))
+    finally:
+        model.roi_heads.requested_pose_source, model.return_obj_coords = None, saved[1]
+    checked, angles, shifts = 0, [], []
+    for frame, out in zip(frames, outputs):
+        detections = {**out, "rotations": out["rotations_rt"], "translations": out["translations_rt"]}
+        with torch.no_grad():
+            R, t, fallback = abc_pose(frame, detections)
+        assert torch.equal(fallback, out["pose_fallback"])
+        angles.append(_angle_deg(R, out["rotations"]))
+        shifts.append((t - out["translations"]).norm(dim=-1))
+        checked += int((~fallback).sum())
+    assert checked > 0
+    angles, shifts = torch.cat(angles), torch.cat(shifts)
+    # an untrained head's coordinates make ill-conditioned fits, where Horn's power iteration
+    # and the SVD may part a little; the rest agree to rounding
+    assert (angles < 0.01).float().mean() >= 0.75 and angles.max() < 1.0
+    assert (shifts < 1e-4).float().mean() >= 0.75 and shifts.max() < 0.005

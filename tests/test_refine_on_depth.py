@@ -155,9 +155,11 @@ def test_noise_holes_and_an_occluder_inside_the_box_are_tolerated(box_scene):
     points, boxes, mask_probs, masks = render_scene([BOX, BOX], R_true.numpy(), t_true.numpy(), extra=[occluder])
     occluded = torch.from_numpy(np.asarray(points[0, 2] > 0)) & ~masks.any(0)
     assert occluded[int(boxes[0, 1]) : int(boxes[0, 3]), int(boxes[0, 0]) : int(boxes[0, 2])].sum() > 100
-    # the mask head's mask covers the occluder too, as an imperfect prediction would
+    # the predicted mask bleeds a few pixels onto the occluder, as an imperfect prediction does
     full_masks = masks.clone()
-    full_masks[0] |= occluded
+    grown = torch.nn.functional.max_pool2d(masks[:1].float()[None], 9, stride=1, padding=4)[0, 0] > 0
+    full_masks[0] |= occluded & grown
+    assert (full_masks[0] & occluded).sum() > 30
     mask_probs = project_masks_on_boxes(full_masks.float(), boxes, torch.arange(2), 28)
     g = torch.Generator().manual_seed(0)
     depth = points[:, 2]

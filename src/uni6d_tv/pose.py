@@ -540,11 +540,10 @@ def depth_residual(
     """How far a pose leaves the observed points from the model: lower agrees better.
 
     The weighted mean distance from each observed point to the nearest model point under
-    the pose, over the ``keep`` fraction of nearest pairs (the error :func:`icp` minimises).
-    With ``visible``, only the model points the camera sees under the pose count
-    (:func:`visible_model_points`), and the mean distance from each of them to the nearest
-    observed point is added: a pose that slides the model along a surface, which the first
-    term cannot see, leaves part of the visible model where nothing was observed.
+    the pose, over the ``keep`` fraction of nearest pairs (the error :func:`icp` minimises);
+    with ``visible``, the nearest of the model points the camera sees under the pose
+    (:func:`visible_model_points`, the error :func:`refine_on_depth` minimises). Only this way
+    round: a visible model point with no observed point near it may be hidden by an occluder.
 
     Args:
         model_points (Tensor): ``[K, P, 3]`` object model points.
@@ -560,17 +559,9 @@ def depth_residual(
     """
     observed, weights = _check_icp_inputs(model_points, observed, weights, rotations, translations)
     _check_keep(keep)
-    if not visible:
-        _, distance = nearest_model_points(model_points, rotations, translations, observed)
-        return _trimmed_mean(distance, weights, keep)
-    seen = visible_model_points(model_points, rotations, translations)
+    seen = visible_model_points(model_points, rotations, translations) if visible else None
     _, distance = nearest_model_points(model_points, rotations, translations, observed, visible=seen)
-    # the other way: each visible model point to its nearest weighted observed point
-    placed = transform_points(rotations, translations, model_points)
-    gaps = torch.cdist(placed, observed)
-    gaps = torch.where(weights[:, None, :] > 0, gaps, torch.full_like(gaps, float("inf"))).amin(dim=-1)
-    coverage = _trimmed_mean(torch.nan_to_num(gaps, posinf=0.0), seen.to(weights.dtype) * torch.isfinite(gaps), keep)
-    return _trimmed_mean(distance, weights, keep) + coverage
+    return _trimmed_mean(distance, weights, keep)
 
 
 def correspondence_residual(
