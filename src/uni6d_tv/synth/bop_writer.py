@@ -34,7 +34,16 @@ import trimesh
 from .compose import SyntheticImage
 from .objects import SynthObject
 
-__all__ = ["DEPTH_SCALE", "DEFAULT_SPLIT", "write_models", "write_camera", "ImageWriter", "write_scene_json"]
+__all__ = [
+    "DEPTH_SCALE",
+    "DEFAULT_SPLIT",
+    "write_models",
+    "write_camera",
+    "write_annotated_image",
+    "make_scene_folders",
+    "ImageWriter",
+    "write_scene_json",
+]
 
 #: BOP ``depth_scale`` of the written depth PNGs: ``png value * DEPTH_SCALE`` = millimetres.
 DEPTH_SCALE = 0.1
@@ -93,6 +102,77 @@ def _depth_png(depth: np.ndarray) -> np.ndarray:
     return np.clip(units, 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
 
+_FOLDERS = ("rgb", "depth", "mask", "mask_visib")
+
+
+def write_annotated_image(
+    scene_dir: Path,
+    im_id: int,
+    *,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    obj_ids: Sequence[int],
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    silhouettes: np.ndarray,
+    visible: np.ndarray,
+) -> Dict[str, object]:
+    """Write one annotated RGB-D image into a BOP scene folder (its folders must exist).
+
+    Args:
+        scene_dir (Path): the scene folder, holding ``rgb/``, ``depth/``, ``mask/``, ``mask_visib/``.
+        im_id (int): the image id.
+        rgb (ndarray): ``[H, W, 3]`` uint8 RGB.
+        depth (ndarray): ``[H, W]`` depth in metres, 0 where unmeasured.
+        K (ndarray): ``[3, 3]`` intrinsics.
+        obj_ids (Sequence[int]): the ``N`` annotated objects' ids.
+        rotations (ndarray): ``[N, 3, 3]`` object-to-camera rotations.
+        translations (ndarray): ``[N, 3]`` object-to-camera translations, metres.
+        silhouettes (ndarray): ``[N, H, W]`` bool full (unoccluded) masks.
+        visible (ndarray): ``[N, H, W]`` bool visible masks.
+
+    Returns:
+        dict: ``{"scene_id", "im_id", "scene_gt", "scene_camera", "scene_gt_info"}`` entries
+        for :func:`write_scene_json` (``scene_camera`` has ``cam_K`` and ``depth_scale``).
+    """
+    name = f"{im_id:06d}"
+    _png(scene_dir / "rgb" / f"{name}.png", np.ascontiguousarray(rgb[..., ::-1]), _PNG_RGB)
+    _png(scene_dir / "depth" / f"{name}.png", _depth_png(depth), _PNG_DEPTH)
+    gt, info = [], []
+    for gt_index, obj_id in enumerate(obj_ids):
+        silhouette, seen = silhouettes[gt_index], visible[gt_index]
+        _png(scene_dir / "mask" / f"{name}_{gt_index:06d}.png", silhouette.astype(np.uint8) * 255, _PNG_MASK)
+        _png(scene_dir / "mask_visib" / f"{name}_{gt_index:06d}.png", seen.astype(np.uint8) * 255, _PNG_MASK)
+        gt.append(
+            {
+                "cam_R_m2c": [float(x) for x in rotations[gt_index].ravel()],
+                "cam_t_m2c": [float(x) * 1000.0 for x in translations[gt_index]],
+                "obj_id": int(obj_id),
+            }
+        )
+        px_all, px_visib = int(silhouette.sum()), int(seen.sum())
+        info.append(
+            {
+                "bbox_obj": _bbox(silhouette),
+                "bbox_visib": _bbox(seen),
+                "px_count_all": px_all,
+                "px_count_valid": int((silhouette & (depth > 0)).sum()),
+                "px_count_visib": px_visib,
+                "visib_fract": min(px_visib / px_all, 1.0) if px_all else 0.0,
+            }
+        )
+    camera = {"cam_K": [float(x) for x in np.asarray(K).ravel()], "depth_scale": DEPTH_SCALE}
+    return {"scene_id": int(scene_dir.name), "im_id": im_id, "scene_gt": gt, "scene_camera": camera,
+            "scene_gt_info": info}  # fmt: skip
+
+
+def make_scene_folders(scene_dir: Path, extra: Sequence[str] = ()) -> None:
+    """Create a BOP scene folder's image folders (``rgb``, ``depth``, ``mask``, ``mask_visib`` and ``extra``)."""
+    for folder in (*_FOLDERS, *extra):
+        (scene_dir / folder).mkdir(parents=True, exist_ok=True)
+
+
 class ImageWriter:
     """Write images into ``<split_dir>/SSSSSS/`` and return their JSON entries.
 
@@ -119,14 +199,9 @@ class ImageWriter:
         scene_id, im_id = self.location(index)
         scene_dir = self.split_dir / f"{scene_id:06d}"
         if scene_id not in self._created:
-            folders = ["rgb", "depth", "mask", "mask_visib"]
-            folders += ["depth_clean"] * self.save_clean_depth + ["obj_coords"] * self.save_obj_coords
-            for folder in folders:
-                (scene_dir / folder).mkdir(parents=True, exist_ok=True)
+            make_scene_folders(scene_dir, ["depth_clean"] * self.save_clean_depth + ["obj_coords"] * self.save_obj_coords)
             self._created.add(scene_id)
         name = f"{im_id:06d}"
-        _png(scene_dir / "rgb" / f"{name}.png", np.ascontiguousarray(image.rgb[..., ::-1]), _PNG_RGB)
-        _png(scene_dir / "depth" / f"{name}.png", _depth_png(image.depth), _PNG_DEPTH)
         if self.save_clean_depth:
             _png(scene_dir / "depth_clean" / f"{name}.png", _depth_png(image.depth_clean), _PNG_DEPTH)
         render, scene = image.render, image.scene
@@ -134,39 +209,17 @@ class ImageWriter:
             np.savez_compressed(
                 scene_dir / "obj_coords" / f"{name}.npz", obj_coords=render.obj_coords, gt_index=render.instance
             )
-
-        gt, info = [], []
-        for gt_index, obj_id in enumerate(scene.obj_ids):
-            silhouette = render.silhouettes[gt_index]
-            visible = render.instance == gt_index
-            _png(scene_dir / "mask" / f"{name}_{gt_index:06d}.png", silhouette.astype(np.uint8) * 255, _PNG_MASK)
-            _png(scene_dir / "mask_visib" / f"{name}_{gt_index:06d}.png", visible.astype(np.uint8) * 255, _PNG_MASK)
-            gt.append(
-                {
-                    "cam_R_m2c": [float(x) for x in scene.rotations[gt_index].ravel()],
-                    "cam_t_m2c": [float(x) * 1000.0 for x in scene.translations[gt_index]],
-                    "obj_id": int(obj_id),
-                }
-            )
-            px_all, px_visib = int(silhouette.sum()), int(visible.sum())
-            info.append(
-                {
-                    "bbox_obj": _bbox(silhouette),
-                    "bbox_visib": _bbox(visible),
-                    "px_count_all": px_all,
-                    "px_count_valid": int((silhouette & (image.depth > 0)).sum()),
-                    "px_count_visib": px_visib,
-                    "visib_fract": px_visib / px_all if px_all else 0.0,
-                }
-            )
+        visible = render.instance[None] == np.arange(len(scene.obj_ids), dtype=render.instance.dtype)[:, None, None]
+        entry = write_annotated_image(
+            scene_dir, im_id, rgb=image.rgb, depth=image.depth, K=scene.K, obj_ids=scene.obj_ids,
+            rotations=scene.rotations, translations=scene.translations, silhouettes=render.silhouettes,
+            visible=visible,
+        )  # fmt: skip
         R_wc, t_wc = scene.world_to_camera[:3, :3], scene.world_to_camera[:3, 3]
-        camera = {
-            "cam_K": [float(x) for x in scene.K.ravel()],
-            "depth_scale": DEPTH_SCALE,
-            "cam_R_w2c": [float(x) for x in R_wc.ravel()],
-            "cam_t_w2c": [float(x) * 1000.0 for x in t_wc],
-        }
-        return {"scene_id": scene_id, "im_id": im_id, "scene_gt": gt, "scene_camera": camera, "scene_gt_info": info}
+        entry["scene_camera"].update(
+            {"cam_R_w2c": [float(x) for x in R_wc.ravel()], "cam_t_w2c": [float(x) * 1000.0 for x in t_wc]}
+        )
+        return entry
 
 
 def write_scene_json(scene_dir: Path, entries: Sequence[Dict[str, object]]) -> None:
