@@ -138,7 +138,7 @@ def test_baseline_needs_instances():
 
 
 def _args(**overrides):
-    base = dict(quick=False, settings=None, workers=None)
+    base = dict(quick=False, settings=None, workers=None, real_frames=None)
     return argparse.Namespace(**{**base, **overrides})
 
 

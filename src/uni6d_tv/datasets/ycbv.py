@@ -34,7 +34,7 @@ from .object_coords import ObjectCoordinateRenderer
 from .object_models import YCBV_CLASSES, YCBV_SYMMETRIC_IDS, ObjectModelSet, load_ycbv_models
 from .targets import build_sample, check_depth_units
 
-__all__ = ["YCBVideoDataset"]
+__all__ = ["YCBVideoDataset", "list_ycbv_frames"]
 
 #: Size bound for the units check when no models are loaded: the largest YCB-Video object
 #: (the pitcher base) is about 27 cm across.
@@ -85,6 +85,34 @@ def _read_classes(path: Path) -> Tuple[str, ...]:
     if not names:
         raise ValueError(f"malformed YCB-Video classes file {path}: no class names")
     return tuple(names)
+
+
+def list_ycbv_frames(root: Path, image_set: Optional[str]) -> List[Path]:
+    """The frame prefixes (``<root>/data/0048/000001``: the files are ``<prefix>-color.png``, ...)
+    of a YCB-Video image set, as :class:`YCBVideoDataset` reads them (see its ``image_set``).
+
+    Raises:
+        FileNotFoundError: a missing image-set file or frame folder, or a folder without frames.
+        ValueError: an empty image set, or a line that leads outside the dataset folder.
+    """
+    root = Path(root)
+    if image_set is None or image_set in _SYNTHETIC_SETS:
+        folder = root if image_set is None else root / "data_syn"
+        if not folder.is_dir():
+            raise FileNotFoundError(f"missing YCB-Video frame folder: {folder} does not exist")
+        frames = sorted(folder.glob("*-color.png"))
+        if not frames:
+            raise FileNotFoundError(f"no YCB-Video frames (*-color.png) in {folder}")
+        return [f.with_name(f.name[: -len("-color.png")]) for f in frames]
+    listing = require_file(root / "image_sets" / f"{image_set}.txt", f"YCB-Video image set {image_set!r}")
+    entries = [
+        path_inside(line.strip(), f"{listing} line {number}", "frame")
+        for number, line in enumerate(listing.read_text().splitlines(), start=1)
+        if line.strip()
+    ]
+    if not entries:
+        raise ValueError(f"YCB-Video image set {listing} lists no frames (expected lines such as 0048/000001)")
+    return [root / "data" / entry for entry in entries]
 
 
 class YCBVideoDataset(torch.utils.data.Dataset):
@@ -162,23 +190,7 @@ class YCBVideoDataset(torch.utils.data.Dataset):
         return YCBV_CLASSES
 
     def _list_frames(self) -> List[Path]:
-        if self.image_set is None or self.image_set in _SYNTHETIC_SETS:
-            folder = self.root if self.image_set is None else self.root / "data_syn"
-            if not folder.is_dir():
-                raise FileNotFoundError(f"missing YCB-Video frame folder: {folder} does not exist")
-            frames = sorted(folder.glob("*-color.png"))
-            if not frames:
-                raise FileNotFoundError(f"no YCB-Video frames (*-color.png) in {folder}")
-            return [f.with_name(f.name[: -len("-color.png")]) for f in frames]
-        listing = require_file(self.root / "image_sets" / f"{self.image_set}.txt", f"YCB-Video image set {self.image_set!r}")
-        entries = [
-            path_inside(line.strip(), f"{listing} line {number}", "frame")
-            for number, line in enumerate(listing.read_text().splitlines(), start=1)
-            if line.strip()
-        ]
-        if not entries:
-            raise ValueError(f"YCB-Video image set {listing} lists no frames")
-        return [self.root / "data" / entry for entry in entries]
+        return list_ycbv_frames(self.root, self.image_set)
 
     def __len__(self) -> int:
         return len(self.frames)

@@ -62,12 +62,14 @@ def write_overlays(
     count: int,
     *,
     pose_source: Optional[str] = None,
+    name: str = "test",
 ) -> List[Path]:
     """PNGs of test images: ground truth | model | baseline, each titled, with masks and 3D boxes
     in one colour per class in every panel.
 
     Images under 320 pixels high are drawn twice their size. ``pose_source`` names where the
-    model's poses came from in its panel's title (``"Uni6D (abc+icp)"``).
+    model's poses came from in its panel's title (``"Uni6D (abc+icp)"``); the files are
+    ``<name>_<index>.png``.
     """
     folder.mkdir(parents=True, exist_ok=True)
     model_title = "Uni6D" if pose_source is None else f"Uni6D ({pose_source})"
@@ -86,5 +88,5 @@ def write_overlays(
             drawn = draw_poses(image, prediction, K_drawn, object_points=eval_points, class_names=class_names,
                                style="box", score_threshold=0.0 if is_truth else 0.5, show_scores=not is_truth)  # fmt: skip
             panels.append(titled_panel(drawn, title))
-        written.append(save_png(side_by_side(panels), folder / f"test_{index:04d}.png"))
+        written.append(save_png(side_by_side(panels), folder / f"{name}_{index:04d}.png"))
     return written

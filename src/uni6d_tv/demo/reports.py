@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from typing import TYPE_CHECKING, Any, List, Mapping, Tuple
+from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Tuple
 
 import torch
 
@@ -17,7 +17,7 @@ from .settings import DemoSettings
 if TYPE_CHECKING:
     from .run import DemoResult
 
-__all__ = ["write_reports"]
+__all__ = ["scores_summary", "write_reports"]
 
 _HEADLINE = (
     ("ADD-S AUC", "add_s_auc", 100.0),
@@ -73,6 +73,55 @@ def _model_verdict(result: DemoResult, model: float, baseline: float) -> str:
     )
 
 
+def scores_summary(scores: DemoScores) -> Dict[str, Any]:
+    """``model``, ``baseline``, ``pose_sources``, ``coco`` and ``bop`` of one test set's scores,
+    as ``summary.json`` holds them."""
+    return {
+        "model": scores.model.report.summary(),
+        "baseline": scores.baseline.summary(),
+        "pose_sources": {
+            row.source: {**row.report.summary(), "ms_added": row.ms_added, "fallbacks": row.fallbacks}
+            for row in scores.model.pose_sources
+        },
+        "coco": scores.model.coco,
+        "bop": scores.bop.as_json(),
+    }
+
+
+def _gap_rows(synthetic: Mapping[str, Any], real: Mapping[str, Any]) -> List[Tuple[str, str, str, str]]:
+    """``(metric, synthetic, real, baseline on real)`` rows: the headline pose figures, the
+    detection APs and the BOP average recall (%)."""
+    rows = [(name, _number(synthetic["model"][key], scale), _number(real["model"][key], scale),
+             _number(real["baseline"][key], scale)) for name, key, scale in _HEADLINE]  # fmt: skip
+    for task in ("bbox", "segm"):
+        for key in ("AP", "AP50"):
+            rows.append((f"{task} {key}", _number(synthetic["coco"][task][key], 100.0),
+                         _number(real["coco"][task][key], 100.0), "-"))  # fmt: skip
+    rows.append(("BOP AR", _number(synthetic["bop"]["bop_ar"], 100.0), _number(real["bop"]["bop_ar"], 100.0), "-"))
+    return rows
+
+
+def _real_sections(result: DemoResult, scores: DemoScores, real_scores: DemoScores) -> Tuple[List[str], List[str]]:
+    """The printed and the Markdown lines on the real frames: the gap to the synthetic
+    figures, every pose source, per object, and the BOP recall."""
+    real = result.real
+    rows = _gap_rows(scores_summary(scores), real)
+    width = max(len(r[0]) for r in rows)
+    header = f"{'':{width}}  {'synthetic':>9}  {'real':>9}  {'baseline (real)':>15}"
+    title = f"Sim-to-real: the same model on {real['source']} (%; pose source {result.pose_source}):"
+    text = [title, header, *[f"{n:{width}}  {a:>9}  {b:>9}  {c:>15}" for n, a, b, c in rows], "",
+            "Every pose source on the real frames (pooled, %):", pose_source_table(real_scores.model.pose_sources),
+            "Uni6D per object on the real frames:", real_scores.model.report.to_text(),
+            f"Uni6D on the real frames, {real_scores.bop.to_text()}"]  # fmt: skip
+    markdown = [f"## Sim-to-real: {real['source']}", "", f"Pose source {result.pose_source}; %.", "",
+                "| metric | synthetic | real | baseline (real) |", "| --- | ---: | ---: | ---: |",
+                *[f"| {n} | {a} | {b} | {c} |" for n, a, b, c in rows], "",
+                "### Every pose source on the real frames", "", pose_source_table(real_scores.model.pose_sources, markdown=True),
+                "", "### Uni6D per object on the real frames", "", real_scores.model.report.to_markdown(),
+                "### Uni6D on the real frames, BOP 2019 average recall (%)", "", real_scores.bop.to_markdown()]  # fmt: skip
+    return text, markdown
+
+
 def _duration(seconds: float) -> str:
     minutes, rest = divmod(int(round(seconds)), 60)
     return f"{minutes}m{rest:02d}s" if minutes else f"{rest}s"
@@ -97,8 +146,14 @@ def write_reports(
     source: str,
     num_test: int,
     seed: int,
+    *,
+    real_scores: Optional[DemoScores] = None,
 ) -> str:
-    """Write the tables, the CSVs, the BOP results and the summary; return the printed text."""
+    """Write the tables, the CSVs, the BOP results and the summary; return the printed text.
+
+    With ``real_scores`` (``uni6d demo --real-frames``) the text and the Markdown gain the
+    real frames' figures beside the synthetic ones, and ``summary.json`` a ``"real"`` section.
+    """
     paths = result.paths
     model_report, baseline_report = scores.model.report, scores.baseline
     coco = result.coco
@@ -111,7 +166,7 @@ def write_reports(
     )
     context = [
         f"data:     {settings.num_train} training and {num_test} held-out synthetic RGB-D images at {width}x{height} "
-        f"of {len(settings.objects)} objects ({source}); seed {seed}",
+        f"of {len(scores.eval_points)} objects ({source}); seed {seed}",
         f"training: {fit_result.epochs_done} epochs, {fit_result.global_step} steps ({settings.optimizer}, peak lr "
         f"{settings.lr:g}), "
         f"final epoch loss {last_epoch.get('loss', math.nan):.3f}",
@@ -132,6 +187,7 @@ def write_reports(
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
     times += f" ({os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load:.1f} at the end)"
     where = [f"  {name:<19} {path}" for name, path in paths.items()]
+    real_text, real_markdown = _real_sections(result, scores, real_scores) if real_scores is not None else ([], [])
 
     text = "\n".join(
         [title, *context, "",
@@ -142,7 +198,7 @@ def write_reports(
          "Uni6D per object (* = symmetric, scored with ADD-S):", model_report.to_text(),
          "Baseline per object:", baseline_report.to_text(),
          f"Uni6D, {scores.bop.to_text()}",
-         detection, f"times: {times}", "",
+         detection, "", *real_text, *([""] if real_text else []), f"times: {times}", "",
          "overlays: ground truth | Uni6D | baseline (masks, 3D boxes of the posed models)",
          "outputs:", *where]  # fmt: skip
     )
@@ -154,7 +210,8 @@ def write_reports(
          pose_source_table(source_rows, markdown=True), "",
          verdict_markdown, "", "## Uni6D per object", "", model_report.to_markdown(),
          "## Baseline per object", "", baseline_report.to_markdown(),
-         "## Uni6D, BOP 2019 average recall (%)", "", scores.bop.to_markdown(), f"{detection}", "", f"Times: {times}.", ""]  # fmt: skip
+         "## Uni6D, BOP 2019 average recall (%)", "", scores.bop.to_markdown(), f"{detection}", "",
+         *real_markdown, *([""] if real_markdown else []), f"Times: {times}.", ""]  # fmt: skip
     )
     paths["table_text"].write_text(text + "\n")
     paths["table_markdown"].write_text(markdown)
@@ -177,5 +234,7 @@ def write_reports(
         "paths": {name: str(path) for name, path in paths.items()},
         "overlays": [str(p) for p in result.overlays],
     }
+    if result.real is not None:
+        summary["real"] = result.real
     paths["summary"].write_text(json.dumps(_finite(summary), indent=2) + "\n")
     return text

@@ -6,6 +6,11 @@ FPN, small images, few RoIs) on the CPU, evaluates it on held-out scenes and wri
 table, COCO mAP and overlay pictures. Next to the model it scores :class:`MeanPoseBaseline`, a trivial pose
 estimator on the same detections, so the table shows whether the pose heads learned anything.
 
+With ``real_frames`` (a YCB-Video or BOP root; :mod:`.real_frames`) it synthesises realistic
+scenes of the objects those frames show instead, with their own textures, the frames' camera
+and the fitted depth sensor, and scores the model on the real frames too, beside the
+held-out synthetic images.
+
 Everything is seeded: the same seed on the same machine gives the same files.
 
 Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; pixel ``(u, v) = (column,
@@ -31,12 +36,15 @@ from ..engine.checkpoint import ModelSpec, check_writable_dir, model_spec_for
 from ..frame import ChannelConfig
 from ..synth.generate import generate_dataset
 from ..synth.objects import procedural_objects, ycb_objects
+from ..synth.realism import Realism
 from ..synth.scene import SceneConfig
+from ..synth.sensor import DepthNoise
 from .baseline import MeanPoseBaseline
 from .dataset import InMemoryDataset
 from .evaluation import score_demo
 from .overlays import write_overlays
-from .reports import write_reports
+from .real_frames import REAL_SPLIT, RealFrames, check_aspect, open_real_frames, write_real_split
+from .reports import scores_summary, write_reports
 from .settings import DemoSettings
 
 __all__ = ["DemoResult", "demo_model_spec", "run_demo"]
@@ -85,7 +93,7 @@ def demo_model_spec(settings: DemoSettings, train_set: BOPDataset, channels: Cha
         fpn_channels=settings.fpn_channels,
         abc_input_colour=settings.abc_input_colour,
         rotation_representation=settings.rotation_representation,
-        box_detections_per_img=2 * len(settings.objects),
+        box_detections_per_img=2 * len(train_set.classes.obj_ids),
         loss_weights={"abc": settings.abc_weight},
     )
 
@@ -110,6 +118,9 @@ class DemoResult:
         pose_sources (dict[str, dict[str, float]]): every pose source's headline numbers on
             the same detections, with ``ms_added`` (ms per image over the RT head, measured)
             and ``fallbacks``.
+        real (dict, optional): with ``real_frames``, the same figures on the real frames
+            (``model``, ``baseline``, ``pose_sources``, ``coco``, ``bop``), ``frames`` (how
+            many) and ``overlays``.
     """
 
     out_dir: Path
@@ -123,6 +134,7 @@ class DemoResult:
     report_text: str = field(repr=False, default="")
     pose_source: str = "rt"
     pose_sources: Dict[str, Dict[str, float]] = field(default_factory=dict)
+    real: Optional[Dict[str, Any]] = None
 
 
 def _outputs(out_dir: Path) -> Dict[str, Path]:
@@ -175,6 +187,8 @@ def run_demo(
     overwrite: bool = False,
     progress: bool = True,
     pose_source: Optional[str] = None,
+    real_frames: str | os.PathLike | None = None,
+    real_set: Optional[str] = None,
 ) -> DemoResult:
     """Synthesise, train, evaluate against the baseline, and write the results.
 
@@ -195,6 +209,12 @@ def run_demo(
         pose_source (str, optional): the trained model's pose source (``"rt"``, ``"abc"``,
             ``"rt+icp"``, ``"abc+icp"``, ``"auto"``); default the model's. Every source is
             scored either way.
+        real_frames (str or PathLike, optional): a YCB-Video or BOP dataset root: train on
+            realistic scenes of its objects and camera and score on its real frames too,
+            written at the demo's image size into ``data/test_real`` (default settings
+            :meth:`DemoSettings.real`).
+        real_set (str, optional): the YCB-Video image set or BOP split of ``real_frames``;
+            default ``test``, ``keyframe`` or ``val`` where it has one.
 
     Returns:
         DemoResult: the numbers and the paths.
@@ -202,8 +222,15 @@ def run_demo(
     Raises:
         FileExistsError: ``out_dir`` holds an earlier demo's outputs and ``overwrite`` is False.
         PermissionError, NotADirectoryError: ``out_dir`` cannot be written (nothing is written).
+        FileNotFoundError, ValueError: ``real_frames`` lacks a part it needs (named; nothing
+            is written).
     """
-    settings = settings if settings is not None else DemoSettings.full()
+    if settings is None:
+        settings = DemoSettings.full() if real_frames is None else DemoSettings.real()
+    real = None
+    if real_frames is not None:  # checked before anything is written
+        real = open_real_frames(real_frames, image_set=real_set, max_frames=settings.num_real)
+        check_aspect(real.camera, settings.image_size)
     paths = _prepare_out_dir(Path(out_dir), overwrite)
     out_dir = paths["table_text"].parent
     workers = settings.workers
@@ -212,7 +239,13 @@ def run_demo(
 
     # 1. data: one synthesis run; image i comes from its own seeded generator, so scene 0 (the
     # first num_train images) and the test scenes after it never share an image
-    objects, source = _demo_objects(settings.objects, settings.pattern_cycles, settings.texture)
+    scene_config = SceneConfig(objects_per_image=settings.objects_per_image, background=settings.background)
+    depth_noise = DepthNoise()
+    if real is None:
+        objects, source = _demo_objects(settings.objects, settings.pattern_cycles, settings.texture)
+    else:
+        objects, scene_config, depth_noise = _real_scenes(real, settings, scene_config)
+        source = f"the objects of {real.root}, with their textures and camera, in realistic scenes"
     _log(f"[1/4] synthesising {settings.num_train} + {settings.num_test} images of {len(objects)} objects "
          f"({source}) at {settings.image_size[0]}x{settings.image_size[1]} with {workers} processes", progress)  # fmt: skip
     generate_dataset(
@@ -222,7 +255,8 @@ def run_demo(
         objects=objects,
         seed=seed,
         workers=workers,
-        scene_config=SceneConfig(objects_per_image=settings.objects_per_image, background=settings.background),
+        scene_config=scene_config,
+        depth_noise=depth_noise,
         split=_SPLIT,
         images_per_scene=settings.num_train,
         save_clean_depth=False,
@@ -238,6 +272,12 @@ def run_demo(
     # the synthetic models_info.json names no object: the classes take the objects' own names
     class_names = {label: obj.name for label, obj in enumerate(objects, start=1)}
     classes = replace(train_set.classes, names=class_names)
+    real_data = real_set_ = None
+    if real is not None:
+        _log(f"      writing {real.describe()} at {settings.image_size[0]}x{settings.image_size[1]}", progress)
+        write_real_split(real, paths["dataset"], settings.image_size, objects)
+        real_set_ = BOPDataset(paths["dataset"], REAL_SPLIT, label_map=label_map)
+        real_data = InMemoryDataset(real_set_, workers=loader_workers)
     seconds["data"] = time.perf_counter() - started
 
     # 2. model and training
@@ -283,6 +323,11 @@ def run_demo(
     baseline = MeanPoseBaseline.fit(target for _, target in train_data.samples)
     test_classes = replace(test_set.classes, names=class_names)
     scores = score_demo(model, test_data, test_classes, baseline, settings, test_set=test_set, device=device, seed=seed)
+    real_scores = None
+    if real_data is not None:
+        _log(f"      and on {len(real_data)} real frames", progress)
+        real_scores = score_demo(model, real_data, replace(real_set_.classes, names=class_names), baseline, settings,
+                                 test_set=real_set_, device=device, seed=seed)  # fmt: skip
     seconds["eval"] = time.perf_counter() - phase
 
     # 4. outputs
@@ -290,22 +335,37 @@ def run_demo(
     phase = time.perf_counter()
     overlays = write_overlays(paths["overlays"], test_data, scores.outputs, baseline, scores.eval_points,
                               class_names, settings.num_overlays, pose_source=model.pose_source)  # fmt: skip
+    real_summary = None
+    if real_scores is not None:
+        real_overlays = write_overlays(paths["overlays"], real_data, real_scores.outputs, baseline, real_scores.eval_points,
+                                       class_names, settings.num_overlays, pose_source=model.pose_source, name="real")  # fmt: skip
+        real_summary = {**scores_summary(real_scores), "frames": len(real_data), "source": real.describe(),
+                        "overlays": [str(p) for p in real_overlays]}  # fmt: skip
+        overlays += real_overlays
     seconds["outputs"] = time.perf_counter() - phase
     seconds["total"] = time.perf_counter() - started
+    figures = scores_summary(scores)
     result = DemoResult(
         out_dir=out_dir,
         paths=paths,
         overlays=overlays,
-        model=scores.model.report.summary(),
-        baseline=scores.baseline.summary(),
-        coco=scores.model.coco,
+        model=figures["model"],
+        baseline=figures["baseline"],
+        coco=figures["coco"],
         seconds=seconds,
         learned=scores.model.report.pooled.add_s_auc > scores.baseline.pooled.add_s_auc,
         pose_source=model.pose_source,
-        pose_sources={
-            row.source: {**row.report.summary(), "ms_added": row.ms_added, "fallbacks": row.fallbacks}
-            for row in scores.model.pose_sources
-        },
+        pose_sources=figures["pose_sources"],
+        real=real_summary,
     )
-    result.report_text = write_reports(result, scores, settings, fit_result, source, len(test_data), seed)
+    result.report_text = write_reports(result, scores, settings, fit_result, source, len(test_data), seed,
+                                       real_scores=real_scores)  # fmt: skip
     return result
+
+
+def _real_scenes(real: RealFrames, settings: DemoSettings, scene_config: SceneConfig):
+    """The real frames' objects, and realistic scenes of them seen by the frames' camera at the
+    demo's image size with the depth sensor fitted to real frames."""
+    camera = real.camera.resized(*settings.image_size)
+    scene_config = replace(scene_config, intrinsics=camera.K, realism=Realism())
+    return real.objects(), scene_config, DepthNoise.structured_light()

@@ -65,7 +65,9 @@ class DemoSettings:
         eval_points (int): points per object the metrics evaluate ADD / ADD-S on.
         rotation_representation (str): the RT head's rotation output, ``"quaternion"`` (the
             paper's) or ``"6d"``.
-        num_overlays (int): test images drawn as overlay PNGs.
+        num_overlays (int): test images drawn as overlay PNGs (and as many real frames).
+        num_real (int): with ``--real-frames``, the most real frames evaluated, evenly spread
+            over the image set.
         workers (int): processes for data generation and loading; 1 (default) works in this
             process, which at the demo's sizes is faster than starting workers (the quick demo's
             data: 5 s against 12 s with 2 processes on 2 cores; BENCHMARKS.md).
@@ -101,13 +103,14 @@ class DemoSettings:
     eval_points: int = 1000
     rotation_representation: str = "quaternion"
     num_overlays: int = 6
+    num_real: int = 60
     workers: int = 1
 
     def __post_init__(self):
         for name in ("image_size", "objects_per_image", "lr_milestones", "rt_weights", "rt_weight_milestones",
                      "rpn_pre_nms_top_n", "rpn_post_nms_top_n", "objects", "mask_head_layers"):  # fmt: skip
             object.__setattr__(self, name, tuple(getattr(self, name)))
-        for name in ("num_train", "num_test", "epochs", "batch_size", "num_model_points", "eval_points"):
+        for name in ("num_train", "num_test", "epochs", "batch_size", "num_model_points", "eval_points", "num_real"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"DemoSettings.{name} must be a positive integer, got {value!r}")
@@ -127,6 +130,20 @@ class DemoSettings:
     def quick(cls) -> "DemoSettings":
         """``uni6d demo --quick``: the same task with fewer images and epochs."""
         return cls(num_train=96, num_test=24, epochs=9, lr_milestones=(7,), rt_weight_milestones=(0, 7), num_overlays=4)
+
+    @classmethod
+    def real(cls) -> "DemoSettings":
+        """``uni6d demo --real-frames``: realistic scenes of the real frames' objects at 256x192
+        (their objects are smaller in the image than the demo's), 240 training images, 16 epochs,
+        60 real frames: sized for a target of 30 minutes on 2 idle cores (not measured)."""
+        return cls(image_size=(256, 192), num_train=240, num_test=40, objects_per_image=(3, 6), background="surfaces",
+                   epochs=16, lr_milestones=(12,), rt_weight_milestones=(0, 12), num_real=60)  # fmt: skip
+
+    @classmethod
+    def real_quick(cls) -> "DemoSettings":
+        """``uni6d demo --real-frames --quick``: the same with fewer images, epochs and real frames."""
+        return replace(cls.real(), num_train=64, num_test=16, epochs=6, lr_milestones=(5,), rt_weight_milestones=(0, 5),
+                       num_real=20, num_overlays=4)  # fmt: skip
 
     def to_dict(self) -> Dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}

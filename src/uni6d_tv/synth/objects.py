@@ -371,8 +371,12 @@ def _file_appearance(mesh: trimesh.Trimesh, texture: Optional[np.ndarray], path:
     return None
 
 
-def _find_meshes(models_dir: Path):
-    """``(obj_id, name, path)`` of each mesh, and whether the folder is a BOP models folder."""
+def _find_meshes(models_dir: Path, class_names: Optional[Sequence[str]] = None):
+    """``(obj_id, name, path)`` of each mesh, and whether the folder is a BOP models folder.
+
+    Outside a BOP folder the ids are 1, 2, ... in sorted name order, or with ``class_names``
+    each mesh's position in it (1-based), meshes it does not name left out.
+    """
     bop = sorted(models_dir.glob("obj_[0-9][0-9][0-9][0-9][0-9][0-9].ply"))
     if bop:
         return [(int(p.stem[4:]), p.stem, p) for p in bop], True
@@ -386,6 +390,9 @@ def _find_meshes(models_dir: Path):
             found = [p for p in candidates if p.is_file()]
             if found:
                 entries.append((child.name, found[0]))
+    if class_names is not None:
+        ids = {name: obj_id for obj_id, name in enumerate(class_names, start=1)}
+        return [(ids[name], name, path) for name, path in entries if name in ids], False
     return [(i, name, path) for i, (name, path) in enumerate(entries, start=1)], False
 
 
@@ -395,6 +402,7 @@ def load_models_dir(
     mesh_units: str = "auto",
     texture_size: int = 1024,
     obj_ids: Optional[Sequence[int]] = None,
+    class_names: Optional[Sequence[str]] = None,
     symmetric_names: Collection[str] = YCBV_SYMMETRIC_NAMES,
     pattern_cycles: float = PATTERN_CYCLES,
     texture: str = "pattern",
@@ -405,7 +413,8 @@ def load_models_dir(
         * a BOP models folder: ``obj_XXXXXX.ply`` (ids from the names), with
           ``models_info.json`` (its symmetries are kept), in millimetres;
         * meshes (``.ply``, ``.obj``, ``.stl``) and/or sub-folders holding one (the YCB-Video
-          layout ``<name>/textured.obj``), ids 1, 2, ... in sorted name order.
+          layout ``<name>/textured.obj``), ids 1, 2, ... in sorted name order, or the
+          position in ``class_names``.
 
     Args:
         models_dir (str or Path): the folder.
@@ -413,6 +422,9 @@ def load_models_dir(
             millimetres when the median bounding-box diagonal exceeds 3 units.
         texture_size (int): textures are downsampled to at most this many pixels a side.
         obj_ids (Sequence[int], optional): load only these ids.
+        class_names (Sequence[str], optional): outside a BOP folder, the class names in id
+            order (id = position + 1, as YCB-Video's ``classes.txt``): each mesh's id is its
+            name's position, and meshes it does not name are left out.
         symmetric_names (Collection[str]): outside a BOP folder (whose ``models_info.json``
             has the symmetries), the objects whose mesh symmetries are found and kept
             (YCB-Video's ADD-S objects by default).
@@ -435,7 +447,7 @@ def load_models_dir(
         raise FileNotFoundError(f"models folder {models_dir} does not exist (expected a folder of meshes)")
     if mesh_units not in ("auto", "m", "mm"):
         raise ValueError(f"mesh_units must be 'auto', 'm' or 'mm', got {mesh_units!r}")
-    entries, is_bop = _find_meshes(models_dir)
+    entries, is_bop = _find_meshes(models_dir, class_names)
     if not entries:
         raise ValueError(
             f"no meshes found in {models_dir}: expected obj_XXXXXX.ply (BOP), {'/'.join(MESH_SUFFIXES)} "
