@@ -175,12 +175,12 @@ def open_dataset(
 _EVALUATION_SPLITS = ("test", "keyframe", "val")
 
 
-def choose_split(root: str, dataset_format: str, *, command: str) -> str:
+def choose_split(root: str, dataset_format: str, *, command: str, option: str = "--split") -> str:
     """The split to evaluate when ``--split`` is not given: ``test`` where the dataset has it.
 
     Otherwise the first of ``test*``, ``keyframe``, ``val*``, or the only split there is; the
-    choice is printed. Splits are BOP split folders (holding scene folders) or YCB-Video image
-    sets (``image_sets/*.txt``).
+    choice is printed, as the command's ``option``. Splits are BOP split folders (holding scene
+    folders) or YCB-Video image sets (``image_sets/*.txt``).
 
     Raises:
         FileNotFoundError: no dataset folder, or one without any split.
@@ -202,9 +202,9 @@ def choose_split(root: str, dataset_format: str, *, command: str) -> str:
         return "test"
     preferred = [s for name in _EVALUATION_SPLITS for s in splits if s.startswith(name)]
     if not preferred and len(splits) > 1:
-        raise ValueError(f"{path} has no test split: choose one of {splits} with --split")
+        raise ValueError(f"{path} has no test split: choose one of {splits} with {option}")
     chosen = (preferred or splits)[0]
-    print(f"uni6d {command}: {path} has no 'test' split; using --split {chosen} (it has {splits})")
+    print(f"uni6d {command}: {path} has no 'test' split; using {option} {chosen} (it has {splits})")
     return chosen
 
 

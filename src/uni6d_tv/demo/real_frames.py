@@ -136,7 +136,7 @@ def open_real_frames(root: str | Path, *, image_set: Optional[str] = None, max_f
         expected = "models/<class name>/textured.obj and points.xyz" if layout == "ycbv" else "models/models_info.json"
         raise FileNotFoundError(f"{root} has no models/ folder (expected {expected})")
     if image_set is None:
-        image_set = choose_split(str(root), layout, command="demo --real-frames")
+        image_set = choose_split(str(root), layout, command="demo", option="--real-set")
     if layout == "ycbv":
         return _open_ycbv(root, image_set, max_frames)
     return _open_bop(root, image_set, max_frames)
@@ -234,10 +234,10 @@ def _read_bop_frame(dataset, scene_dir: Path, im_id: int) -> _Frame:
 
 def _nearest(image: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
     """``image`` (``[..., H, W]``) resampled to ``size = (width, height)`` at the nearest source
-    pixel of each pixel centre (for depth and masks, which must not blend)."""
+    pixel of each pixel centre (for depth and masks, which must not blend); halves round up."""
     height, width = image.shape[-2:]
-    columns = np.clip(np.round((np.arange(size[0]) + 0.5) * width / size[0] - 0.5), 0, width - 1).astype(np.intp)
-    rows = np.clip(np.round((np.arange(size[1]) + 0.5) * height / size[1] - 0.5), 0, height - 1).astype(np.intp)
+    columns = np.clip(np.floor((np.arange(size[0]) + 0.5) * width / size[0]), 0, width - 1).astype(np.intp)
+    rows = np.clip(np.floor((np.arange(size[1]) + 0.5) * height / size[1]), 0, height - 1).astype(np.intp)
     return image[..., rows[:, None], columns[None, :]]
 
 
