@@ -179,6 +179,10 @@ def test_a_bop_root_is_read_as_well(ycbv_root, tmp_path):
     assert bop.layout == "bop" and bop.image_set == REAL_SPLIT
     assert [(s, i) for s, i, _ in bop.frames] == [(7, 1), (7, 3)] and sorted(bop.names) == [1, 3]
     np.testing.assert_allclose(bop.camera.matrix, K)
+    (tmp_path / "models" / "models_info.json").rename(tmp_path / "models_info.json")
+    with pytest.raises(FileNotFoundError, match=r"has no models/models_info.json \(expected the models' diameters"):
+        open_real_frames(tmp_path, max_frames=10)
+    (tmp_path / "models_info.json").rename(tmp_path / "models" / "models_info.json")
     again = tmp_path / "again"
     write_models(again, bop.objects())
     write_real_split(bop, again, (WIDTH, HEIGHT), bop.objects())
@@ -223,10 +227,13 @@ def test_a_root_missing_a_part_is_refused_before_anything_is_written(ycbv_root, 
     assert not out.exists()
 
 
-def test_missing_image_set_names_it(ycbv_root):
+def test_missing_image_set_names_it(ycbv_root, tmp_path):
     root, _ = ycbv_root
     with pytest.raises(FileNotFoundError, match=r"image set 'val'"):
         open_real_frames(root, image_set="val", max_frames=5)
+    no_sets = _broken(root, tmp_path, lambda r: shutil.rmtree(r / "image_sets"))
+    with pytest.raises(FileNotFoundError, match=r"holds no split \(expected image_sets/\*.txt\)"):
+        open_real_frames(no_sets, max_frames=5)
     with pytest.raises(FileNotFoundError, match=r"real frames folder .*nowhere does not exist"):
         open_real_frames(root / "nowhere", max_frames=5)
 
@@ -280,3 +287,10 @@ def test_tiny_real_frames_demo_end_to_end(ycbv_root, tmp_path):
     assert [Path(p).name for p in real["overlays"]] == ["real_0000.png"]
     assert all(Path(p).is_file() for p in real["overlays"])
     assert (out / "data" / REAL_SPLIT / "000007" / "scene_gt.json").is_file()
+    from uni6d_tv.metrics import bop_results_filename
+
+    real_results = Path(summary["paths"]["bop_results_real"])
+    assert real_results.name == bop_results_filename("uni6d-demo", "data", REAL_SPLIT) and str(real_results) in text
+    if real_results.exists():  # written when the model detected anything on the real frames
+        rows = [line.split(",") for line in real_results.read_text().splitlines()[1:]]
+        assert {(int(r[0]), int(r[1])) for r in rows} <= {(7, 1), (7, 3)} and {int(r[2]) for r in rows} <= {1, 3}

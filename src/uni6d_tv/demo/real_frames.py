@@ -82,11 +82,16 @@ class RealFrames:
         scenes = sorted({scene for scene, _, _ in self.frames})
         return f"{len(self.frames)} real frames of {len(scenes)} scenes of {self.root} ({kind} {self.image_set})"
 
-    def objects(self) -> List[SynthObject]:
+    def objects(self, *, texture: str = "gradient") -> List[SynthObject]:
         """The meshes of the objects the frames show, with their own texture or vertex colours,
-        under their dataset ids (YCB-Video class ids, BOP object ids)."""
+        under their dataset ids (YCB-Video class ids, BOP object ids).
+
+        Args:
+            texture (str): what meshes without their own appearance are painted with
+                (:data:`~uni6d_tv.synth.objects.TEXTURES`).
+        """
         return load_models_dir(
-            self.models_dir, texture_size=_TEXTURE_SIZE, obj_ids=sorted(self.names), texture="gradient",
+            self.models_dir, texture_size=_TEXTURE_SIZE, obj_ids=sorted(self.names), texture=texture,
             class_names=self.class_names or None,
         )  # fmt: skip
 

@@ -217,8 +217,10 @@ def write_reports(
     paths["table_markdown"].write_text(markdown)
     model_report.to_csv(paths["table_csv_model"])
     baseline_report.to_csv(paths["table_csv_baseline"])
-    if scores.model.bop_results:  # the BOP toolkit rejects a results file without estimates
-        write_bop_results(paths["bop_results"], scores.model.bop_results)
+    for name, results in (("bop_results", scores.model.bop_results),
+                          ("bop_results_real", real_scores.model.bop_results if real_scores is not None else None)):  # fmt: skip
+        if results:  # the BOP toolkit rejects a results file without estimates
+            write_bop_results(paths[name], results)
     summary = {
         "model": result.model,
         "baseline": result.baseline,

@@ -54,6 +54,8 @@ _SPLIT = "train_synt"
 _TRAIN_SCENE, _TEST_SCENE = 0, 1
 # metrics.bop_results_filename("uni6d-demo", "data", "train_synt"): METHOD_DATASET-SPLIT-TYPE
 _BOP_RESULTS_NAME = "uni6d-demo_data-train-synt.csv"
+# and on the real frames: bop_results_filename("uni6d-demo", "data", "test_real")
+_REAL_BOP_RESULTS_NAME = "uni6d-demo_data-test-real.csv"
 
 
 def _demo_objects(names: Sequence[str], pattern_cycles: Optional[float], texture: str):
@@ -106,7 +108,8 @@ class DemoResult:
         out_dir (Path): the demo folder.
         paths (dict[str, Path]): every output by name (``dataset``, ``checkpoint``, ``log``,
             ``table_text``, ``table_markdown``, ``table_csv_model``, ``table_csv_baseline``,
-            ``bop_results``, ``summary``, ``overlays``).
+            ``bop_results``, ``summary``, ``overlays``; with ``real_frames`` also
+            ``bop_results_real``).
         overlays (list[Path]): the overlay PNGs.
         model (dict[str, float]): the model's headline pose numbers (pooled).
         baseline (dict[str, float]): the baseline's, on the same detections.
@@ -137,8 +140,8 @@ class DemoResult:
     real: Optional[Dict[str, Any]] = None
 
 
-def _outputs(out_dir: Path) -> Dict[str, Path]:
-    """Every output of a demo in ``out_dir``, by name."""
+def _outputs(out_dir: Path, real: bool) -> Dict[str, Path]:
+    """Every output of a demo in ``out_dir``, by name; ``real``: with ``--real-frames``."""
     return {
         "dataset": out_dir / _DATA,
         "checkpoint": out_dir / _TRAIN / "last.pt",
@@ -150,12 +153,13 @@ def _outputs(out_dir: Path) -> Dict[str, Path]:
         "bop_results": out_dir / _BOP_RESULTS_NAME,
         "summary": out_dir / "summary.json",
         "overlays": out_dir / _OVERLAYS,
+        **({"bop_results_real": out_dir / _REAL_BOP_RESULTS_NAME} if real else {}),
     }
 
 
-def _prepare_out_dir(out_dir: Path, overwrite: bool) -> Dict[str, Path]:
+def _prepare_out_dir(out_dir: Path, overwrite: bool, real: bool) -> Dict[str, Path]:
     out_dir = check_writable_dir(out_dir, what="demo output folder")
-    paths = _outputs(out_dir)
+    paths = _outputs(out_dir, real)
     # the entries directly in out_dir: the run folder holds the checkpoint and the log
     entries = {out_dir / _TRAIN} | {p for p in paths.values() if p.parent == out_dir}
     present = sorted(p for p in entries if p.exists())
@@ -197,7 +201,9 @@ def run_demo(
     ``log.jsonl``), ``results.txt`` / ``results.md`` (model and baseline tables),
     ``results_model.csv`` / ``results_baseline.csv`` (per-object rows),
     ``uni6d-demo_data-train-synt.csv`` (BOP results, named as the BOP toolkit parses them), ``summary.json`` and ``overlays/*.png`` (ground truth, model
-    and baseline side by side).
+    and baseline side by side). With ``real_frames`` also ``data/test_real`` (the real frames as
+    a BOP test split), ``uni6d-demo_data-test-real.csv``, ``overlays/real_*.png`` and
+    ``summary.json``'s ``"real"`` section.
 
     Args:
         out_dir (str or PathLike): the demo folder (created).
@@ -231,7 +237,7 @@ def run_demo(
     if real_frames is not None:  # checked before anything is written
         real = open_real_frames(real_frames, image_set=real_set, max_frames=settings.num_real)
         check_aspect(real.camera, settings.image_size)
-    paths = _prepare_out_dir(Path(out_dir), overwrite)
+    paths = _prepare_out_dir(Path(out_dir), overwrite, real is not None)
     out_dir = paths["table_text"].parent
     workers = settings.workers
     seconds: Dict[str, float] = {}
@@ -368,4 +374,4 @@ def _real_scenes(real: RealFrames, settings: DemoSettings, scene_config: SceneCo
     demo's image size with the depth sensor fitted to real frames."""
     camera = real.camera.resized(*settings.image_size)
     scene_config = replace(scene_config, intrinsics=camera.K, realism=Realism())
-    return real.objects(), scene_config, DepthNoise.structured_light()
+    return real.objects(texture=settings.texture), scene_config, DepthNoise.structured_light()
