@@ -9,6 +9,8 @@ package is split by role:
 - :mod:`.dataset`: :class:`InMemoryDataset`, the samples decoded once;
 - :mod:`.evaluation`: the scores, through :func:`uni6d_tv.engine.evaluate` as ``uni6d eval``;
 - :mod:`.reports` and :mod:`.overlays`: the tables, ``summary.json`` and the pictures;
+- :mod:`.real_frames`: a YCB-Video or BOP root's real frames, checked and written as a BOP
+  test split for ``--real-frames``;
 - :mod:`.cpu`: :func:`idle_cores`, the torch threads the machine leaves room for;
 - :mod:`.run`: :func:`run_demo`.
 
