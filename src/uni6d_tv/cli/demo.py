@@ -46,7 +46,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="The whole job on a fresh machine: synthetic YCB data, training, evaluation, tables, pictures.",
         examples=_EXAMPLES,
     )
-    parser.add_argument("--quick", action="store_true", help="a smaller run, about 2 min 55 s on 2 idle cores")
+    parser.add_argument("--quick", action="store_true", help="a smaller run, about 2 min 55 s on 2 idle cores "
+                        "(with --real-frames: 64 training images, 6 epochs, 20 real frames)")
     parser.add_argument("--out", metavar="DIR", default="uni6d_demo", help="output folder (default ./uni6d_demo)")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same results (default 0)")
     parser.add_argument("--device", default="cpu", help="where to train: cpu (default), cuda, cuda:N")
