@@ -294,3 +294,41 @@ def test_tiny_real_frames_demo_end_to_end(ycbv_root, tmp_path):
     if real_results.exists():  # written when the model detected anything on the real frames
         rows = [line.split(",") for line in real_results.read_text().splitlines()[1:]]
         assert {(int(r[0]), int(r[1])) for r in rows} <= {(7, 1), (7, 3)} and {int(r[2]) for r in rows} <= {1, 3}
+
+
+# --- the shared real frames ----------------------------------------------------------------------
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ycbv"
+
+
+@pytest.mark.skipif(not (DATA / "real_video").is_dir(), reason=f"reference data {DATA / 'real_video'} is absent")
+def test_real_ycbv_frames_written_at_the_demo_size_keep_depth_on_the_posed_models(tmp_path):
+    root = tmp_path / "ycbv"
+    (root / "data").mkdir(parents=True)
+    (root / "image_sets").mkdir()
+    for video in ("0000", "0001"):
+        (root / "data" / video).symlink_to(DATA / "real_video" / video)
+    (root / "models").symlink_to(DATA / "models")
+    (root / "classes.txt").symlink_to(DATA / "classes.txt")
+    (root / "image_sets" / "keyframe.txt").write_text("0000/000005\n0001/000010\n")
+    real = open_real_frames(root, max_frames=10)
+    assert real.names == {1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 5: "006_mustard_bottle",
+                          8: "009_gelatin_box", 14: "025_mug", 21: "061_foam_brick"}  # fmt: skip
+    assert (real.camera.width, real.camera.height) == (640, 480)
+    objects = real.objects()
+    assert all(obj.appearance.kind == "texture" for obj in objects)
+    write_models(tmp_path / "demo", objects)
+    size = (256, 192)
+    write_real_split(real, tmp_path / "demo", size, objects)
+    dataset = BOPDataset(tmp_path / "demo", REAL_SPLIT)
+    renderer = RaycastRenderer({obj.obj_id: obj.mesh for obj in objects})
+    for index, image in enumerate(dataset.images):
+        frame, target = dataset[index]
+        sensor = frame[3].numpy()
+        for mask, inst in zip(target["masks"].numpy().astype(bool), image.instances):
+            rendered = renderer.render([inst.obj_id], inst.rotation[None], inst.translation[None], image.K, *size).depth
+            pixels = mask & (sensor > 0) & (rendered > 0)
+            assert pixels.sum() > 50, (image.im_id, inst.obj_id)
+            # the masked sensor depth lies on the posed model at the resized intrinsics
+            residual = np.median(np.abs(sensor[pixels] - rendered[pixels]))
+            assert residual < 5e-3, f"image {image.im_id} object {inst.obj_id}: median {residual * 1e3:.1f} mm"
