@@ -231,6 +231,14 @@ def test_missing_image_set_names_it(ycbv_root, tmp_path):
     root, _ = ycbv_root
     with pytest.raises(FileNotFoundError, match=r"image set 'val'"):
         open_real_frames(root, image_set="val", max_frames=5)
+    with pytest.raises(ValueError, match=r"--real-set syn is YCB-Video's synthetic frames"):
+        open_real_frames(root, image_set="syn", max_frames=5)
+    (root / "image_sets" / "flat.txt").write_text("000001\n")
+    try:
+        with pytest.raises(ValueError, match=r"lists 000001: expected <video>/<frame> numbers such as 0048/000001"):
+            open_real_frames(root, image_set="flat", max_frames=5)
+    finally:
+        (root / "image_sets" / "flat.txt").unlink()
     no_sets = _broken(root, tmp_path, lambda r: shutil.rmtree(r / "image_sets"))
     with pytest.raises(FileNotFoundError, match=r"holds no split \(expected image_sets/\*.txt\)"):
         open_real_frames(no_sets, max_frames=5)

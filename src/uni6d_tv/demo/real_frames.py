@@ -148,14 +148,21 @@ def open_real_frames(root: str | Path, *, image_set: Optional[str] = None, max_f
 
 
 def _open_ycbv(root: Path, image_set: str, max_frames: int) -> RealFrames:
-    from ..datasets.ycbv import _read_classes, _read_meta, list_ycbv_frames
+    from ..datasets.ycbv import _SYNTHETIC_SETS, _read_classes, _read_meta, list_ycbv_frames
 
     classes_file = next((p for p in (root / "classes.txt", root / "image_sets" / "classes.txt") if p.is_file()), None)
     if classes_file is None:
         raise FileNotFoundError(f"YCB-Video root {root} has no classes.txt (expected the class names, one a line, "
                                 "in classes.txt or image_sets/classes.txt)")  # fmt: skip
     class_names = _read_classes(classes_file)
+    if image_set in _SYNTHETIC_SETS:
+        raise ValueError(f"--real-set {image_set} is YCB-Video's synthetic frames (data_syn/): name a set of real "
+                         "frames, such as keyframe")  # fmt: skip
     prefixes = _spread(list_ycbv_frames(root, image_set), max_frames)
+    for prefix in prefixes:  # the scene and image ids come from the names
+        if not (prefix.parent.name.isdigit() and prefix.name.isdigit()):
+            raise ValueError(f"YCB-Video image set {image_set!r} lists {prefix.relative_to(root / 'data')}: expected "
+                             "<video>/<frame> numbers such as 0048/000001")  # fmt: skip
     names: Dict[int, str] = {}
     for prefix in prefixes:
         for suffix in _YCBV_FILES:
