@@ -207,7 +207,7 @@ def _broken(root: Path, tmp_path: Path, damage) -> Path:
         (lambda r: shutil.rmtree(r / "data"), FileNotFoundError, r"has no data/ folder \(expected data/<video>"),
         (lambda r: (r / "classes.txt").unlink(), FileNotFoundError, r"has no classes.txt \(expected the class names"),
         (lambda r: shutil.rmtree(r / "models" / "103_cone"), FileNotFoundError,
-         r"the real frames show 103_cone but .*103_cone has no mesh and points.xyz"),
+         r"the real frames show 103_cone but .*103_cone lacks a mesh or points.xyz"),
         (lambda r: (r / "models" / "101_box" / "points.xyz").unlink(), FileNotFoundError, r"show 101_box but"),
         (lambda r: shutil.rmtree(r / "models"), FileNotFoundError, r"has no models/ folder \(expected models/<class name>"),
         (lambda r: (r / "image_sets" / "keyframe.txt").write_text("\n"), ValueError,

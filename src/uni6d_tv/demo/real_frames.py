@@ -117,9 +117,10 @@ def open_real_frames(root: str | Path, *, image_set: Optional[str] = None, max_f
         max_frames (int): frames kept, evenly spread over the image set.
 
     Raises:
-        FileNotFoundError: the root, or a folder or file it needs, is missing (named, with
-            what was expected).
-        ValueError: an empty image set, a malformed file, or an object without a model.
+        FileNotFoundError: the root, or a folder or file it needs (``data/``, ``classes.txt``,
+            the image set, a frame's files, the model of an object the frames show), is
+            missing: named, with what was expected.
+        ValueError: an empty image set, a malformed file or line, or YCB-Video's synthetic set.
     """
     from ..cli.common import choose_split
 
@@ -176,7 +177,7 @@ def _open_ycbv(root: Path, image_set: str, max_frames: int) -> RealFrames:
         folder = root / "models" / name
         meshes = [p for p in folder.glob("*") if p.suffix.lower() in MESH_SUFFIXES] if folder.is_dir() else []
         if not meshes or not (folder / "points.xyz").is_file():
-            raise FileNotFoundError(f"the real frames show {name} but {folder} has no mesh and points.xyz (expected "
+            raise FileNotFoundError(f"the real frames show {name} but {folder} lacks a mesh or points.xyz (expected "
                                     f"{folder}/textured.obj, or another {'/'.join(MESH_SUFFIXES)} mesh, and points.xyz)")  # fmt: skip
     frames = tuple((int(p.parent.name), int(p.name), p) for p in prefixes)
     camera = read_camera(prefixes[0].with_name(prefixes[0].name + "-meta.mat"))
