@@ -110,6 +110,7 @@ def main(argv=None) -> None:
     parser.add_argument("--every", type=int, default=4, help="use every N-th frame of each video (default 4)")
     parser.add_argument("--trials", type=int, default=2, help="perturbations per instance and start (default 2)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--num-points", type=int, default=None, help="refine_on_depth's num_points (default: its own)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--device", default="cpu")
     args, device = start_run(parser, argv)
@@ -126,6 +127,7 @@ def main(argv=None) -> None:
             eval_points[label] = torch.from_numpy(np.loadtxt(path, dtype=np.float32))
     # the perturbations and the naive ICP's pixel draws from their own generators, so that every
     # method refines the same starts
+    options = {} if args.num_points is None else {"num_points": args.num_points}
     generator = torch.Generator().manual_seed(args.seed)
     pixel_generator = torch.Generator().manual_seed(args.seed + 1)
     errors = {(s, m): [] for s in STARTS for m in METHODS}
@@ -149,6 +151,7 @@ def main(argv=None) -> None:
                     "refine_on_depth": lambda: refine_on_depth(
                         model.to(device), points.to(device), mask_probs.to(device), boxes.to(device),
                         torch.zeros(len(labels), dtype=torch.int64, device=device), R0.to(device), t0.to(device),
+                        **options,
                     ),
                     "grid path": lambda: grid_path(model, points, mask_probs, boxes, R0, t0),
                     "naive ICP": lambda: naive_icp(model, points, masks, R0, t0, pixel_generator),
