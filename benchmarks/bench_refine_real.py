@@ -3,7 +3,9 @@
 On the real YCB-Video frames in ``../shared/data/ycbv/real_video`` (every ``--every``-th frame
 of each video), each instance's ground-truth pose is perturbed ``--trials`` times by a
 rotation of exactly ``A`` degrees about a random axis and a translation of exactly ``D`` cm in
-a random direction (seeded), then refined by:
+a random direction (seeded), then refined by the methods below. The start 0° / 0 cm refines
+the ground truth itself: where the depth's own optimum lies from the annotated pose, the
+floor of the other rows.
 
 - ``refine_on_depth``: :func:`uni6d_tv.pose.refine_on_depth` (what the model's ``*+icp``
   sources run), on the instance's box and its ground-truth mask as the mask probabilities;
@@ -14,8 +16,8 @@ a random direction (seeded), then refined by:
 
 All run in float32, as the model does, and use 500 model points per object; the errors are ADD, and ADD-S for the five YCB-Video
 symmetric objects, on the dataset's evaluation points (``points.xyz``). Printed per start and
-method: the median error, the share under 1 cm and under 2 mm, and milliseconds per detection
-(each frame's detections batched, median over frames).
+method: the median error, the share under 1 cm and under 2 mm, milliseconds per detection
+(each frame's detections batched, median over frames), and the share under 1 cm per object.
 
     python benchmarks/bench_refine_real.py [--every 4] [--trials 2] [--threads 2] [--device cpu]
 """
@@ -44,7 +46,7 @@ from uni6d_tv.metrics import add_or_add_s_error  # noqa: E402
 from uni6d_tv.pose import icp, refine_on_depth, sample_roi_grid  # noqa: E402
 
 SHARED_YCBV = REPO_ROOT.parent / "shared" / "data" / "ycbv"
-STARTS = ((10.0, 0.02), (20.0, 0.05))
+STARTS = ((0.0, 0.0), (10.0, 0.02), (20.0, 0.05))
 METHODS = ("refine_on_depth", "grid path", "naive ICP")
 
 
@@ -132,6 +134,7 @@ def main(argv=None) -> None:
     pixel_generator = torch.Generator().manual_seed(args.seed + 1)
     errors = {(s, m): [] for s in STARTS for m in METHODS}
     times = {(s, m): [] for s in STARTS for m in METHODS}
+    by_object = {(s, m): {} for s in STARTS for m in METHODS}
     frames_used = 0
     for dataset in datasets:
         for index in range(0, len(dataset), args.every):
@@ -169,8 +172,17 @@ def main(argv=None) -> None:
                             label in YCBV_SYMMETRIC_IDS,
                         )  # fmt: skip
                         errors[start, method].append(float(err))
+                        by_object[start, method].setdefault(label, []).append(float(err))
     print(f"frames: {frames_used} (every {args.every}-th of {len(videos)} videos), trials per instance: {args.trials}, "
           f"detections per start: {len(errors[STARTS[0], METHODS[0]])}")
+    names = {label: datasets[0].class_names[label - 1] for label in eval_points}
+    print("share under 1 cm per object:")
+    for start in STARTS:
+        for method in METHODS:
+            shares = ", ".join(
+                f"{names[label]} {100 * np.mean(np.array(e) < 0.01):.0f} %" for label, e in sorted(by_object[start, method].items())
+            )
+            print(f"  {start[0]:.0f}° / {100 * start[1]:.0f} cm, {method}: {shares}")
     print("| start | method | median ADD(-S) | < 1 cm | < 2 mm | ms / detection |")
     print("| --- | --- | --- | --- | --- | --- |")
     for start in STARTS:

@@ -169,3 +169,31 @@ def test_rotation_error_in_degrees():
     torch.testing.assert_close(rotation_error(R, torch.eye(3).expand(2, 3, 3)), torch.tensor([0.0, 30.0]), atol=1e-3, rtol=0)
     with pytest.raises(ValueError):
         rotation_error(R[0], R[0])
+
+
+def test_a_fit_from_few_distinct_pixels_is_a_fallback_even_when_grid_cells_repeat_them():
+    """A 2 x 2 pixel box: its 14 x 14 grid takes 9 pixels 196 times, which is not a fit from
+    196 points (issue 23 item 6); every source keeps its start and says so."""
+    from uni6d_tv.models.pose_sources import PoseInputs, estimate_poses
+    from uni6d_tv.pose import Correspondences, roi_grid_pixels, sample_roi_grid
+
+    points = torch.zeros(1, 3, 20, 20)
+    points[0, 2] = 0.5
+    points[0, 0] = (torch.arange(20.0) - 10) * 0.5 / 100
+    points[0, 1] = (torch.arange(20.0)[:, None] - 10) * 0.5 / 100
+    boxes = torch.tensor([[5.0, 5.0, 7.0, 7.0]])
+    index = torch.zeros(1, dtype=torch.int64)
+    grid = sample_roi_grid(points, index, boxes, 14).flatten(2).transpose(1, 2)
+    pixels = roi_grid_pixels(boxes, 14, (20, 20))
+    assert pixels.unique().numel() == 9 and pixels.numel() == 196
+    obj = grid - grid.mean(dim=1, keepdim=True)
+    R, t = torch.eye(3)[None], torch.tensor([[0.0, 0.0, 0.5]])
+    inputs = PoseInputs(
+        rt_rotations=R, rt_translations=t, camera_points=points, boxes=boxes, image_index=index,
+        mask_probs=torch.ones(1, 28, 28), model_points=0.01 * torch.randn(1, 50, 3),
+        correspondences=Correspondences(obj, grid, torch.ones(1, 196)), grid_pixels=pixels,
+    )  # fmt: skip
+    estimates = estimate_poses(POSE_SOURCES, inputs)
+    for source in ("abc", "rt+icp", "abc+icp", "auto"):
+        assert estimates[source].fallback.all(), source
+        torch.testing.assert_close(estimates[source].rotations, R)

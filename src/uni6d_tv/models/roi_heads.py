@@ -9,6 +9,7 @@ OpenCV camera frame; quaternions are ``(w, x, y, z)``; object coordinates and mo
 ``x_obj`` in metres in the object's model frame.
 """
 
+import contextlib
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
@@ -511,12 +512,19 @@ class Uni6DRoIHeads(RoIHeads):
         pose_features = self.rt_head(pooled)
         rotation_params, translations = self.rt_predictor(pose_features)
         rotation_params, translations = _select_class(rotation_params, labels), _select_class(translations, labels)
-        if rotation_params.shape[-1] == 6:
-            rotations = rotation_6d_to_matrix(rotation_params)
-            quaternions = rotation_matrix_to_quaternion(rotations)
-        else:
-            quaternions = rotation_params
-            rotations = quaternion_to_rotation_matrix(quaternions)
+        if not self.training:
+            # the poses leave in float32 and the fits start from them: a bfloat16 rotation under
+            # autocast is a rotation only to a few parts in a thousand
+            rotation_params, translations = rotation_params.float(), translations.float()
+        # in training the loss runs under the caller's autocast; at inference in float32
+        precision = contextlib.nullcontext() if self.training else torch.autocast(rotation_params.device.type, enabled=False)
+        with precision:
+            if rotation_params.shape[-1] == 6:
+                rotations = rotation_6d_to_matrix(rotation_params)
+                quaternions = rotation_matrix_to_quaternion(rotations)
+            else:
+                quaternions = rotation_params
+                rotations = quaternion_to_rotation_matrix(quaternions)
         if self.training:
             loss = loss_rt(
                 rotations,
@@ -600,8 +608,13 @@ class Uni6DRoIHeads(RoIHeads):
                 f"pose sources {[s.name for s in required_sources(sources) if s.needs_model_points]} refine the pose "
                 "against the model points: pass object_points=... to the model or its builder"
             )
-        inputs = self._pose_inputs(rt[:2], coords, rois, result, camera_points, image_shapes, original_image_sizes)
-        estimates: Dict[str, PoseEstimate] = estimate_poses(sources, inputs)
+        # geometry in full precision, whatever autocast the network runs under
+        with torch.autocast(rotations.device.type, enabled=False):
+            coords = None if coords is None else coords.float()
+            inputs = self._pose_inputs(rt[:2], coords, rois, result, camera_points.float() if camera_points is not None else None,
+                                       image_shapes, original_image_sizes)  # fmt: skip
+            inputs = inputs._replace(mask_probs=inputs.mask_probs.float())
+            estimates: Dict[str, PoseEstimate] = estimate_poses(sources, inputs)
         if self.return_pose_candidates:
             for source in POSE_SOURCES:
                 outputs.update(zip(pose_output_keys(source), estimates[source]))
