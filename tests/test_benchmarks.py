@@ -176,3 +176,15 @@ def test_synth_realism_prints_time_and_occlusion(capsys):
     assert out.startswith("command: ")
     for name in ("real", "realistic", "plain"):
         assert re.search(rf"^{name} .*\d\.\d\d \d\.\d\d \d\.\d\d \(\d\.\d\d\), \d+ instances", out, re.MULTILINE), name
+
+
+@needs_real_video
+def test_bench_refine_real_prints_every_start_and_method(capsys):
+    import bench_refine_real
+
+    bench_refine_real.main(["--every", "20", "--trials", "1", "--threads", "1"])
+    out = capsys.readouterr().out
+    assert out.startswith("command: ") and "share under 1 cm per object:" in out
+    for start in ("0° / 0 cm", "10° / 2 cm", "20° / 5 cm"):
+        for method in ("refine_on_depth", "grid path", "naive ICP"):
+            assert re.search(rf"^\| {start} \| {method} \| \d+\.\d\d cm \| \d+ % \| \d+ % \| \d+\.\d \|$", out, re.M), (start, method)

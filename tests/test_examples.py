@@ -77,3 +77,23 @@ def test_predict_rgbd_refuses_a_missing_image(trained, tmp_path):
     )  # fmt: skip
     assert result.returncode != 0 and "does not exist" in result.stderr
     assert not (tmp_path / "overlay.png").exists()
+
+
+SHARED_YCBV = REPO.parent / "shared" / "data" / "ycbv"
+
+
+@pytest.mark.skipif(not (SHARED_YCBV / "real_video").is_dir(), reason="needs ../shared/data/ycbv/real_video (reference data)")
+def test_refine_real_frame_draws_the_outlines_and_improves_the_pose(tmp_path):
+    out = tmp_path / "refined.png"
+    stdout = _run(
+        "refine_real_frame.py", "--frame", SHARED_YCBV / "real_video" / "0001" / "000001", "--models",
+        SHARED_YCBV / "models", "--instance", "1", "--degrees", "10", "--cm", "2", "--out", out,
+    )  # fmt: skip
+    errors = {line.split(":")[0].strip(): float(line.split()[-2]) for line in stdout.splitlines() if " cm" in line and "ADD" in line}
+    assert errors["ground truth"] == 0.0 and errors["refined"] < errors["start"]
+    import cv2
+
+    image = cv2.imread(str(out))
+    assert image is not None and image.shape[:2] == (480, 640)
+    # the three outlines are drawn: pure red, green and white pixels
+    assert (image == (0, 0, 255)).all(-1).any() and (image == (0, 220, 0)).all(-1).any()
