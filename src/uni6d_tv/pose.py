@@ -1008,6 +1008,7 @@ def refine_on_depth(
     point_weight: float = 0.1,
     fine_point_weight: float = 0.01,
     min_points: int = 16,
+    observed: Optional[ObservedPoints] = None,
 ) -> RigidFit:
     """Refine poses against the frame's depth inside each detection's mask, at full resolution.
 
@@ -1060,6 +1061,9 @@ def refine_on_depth(
         tolerance (tuple[float, float]): a detection stops once a step turns it less than
             ``tolerance[0]`` radians and moves it less than ``tolerance[1]`` metres.
         min_points (int): fewer distinct weighted pixels keep the starting pose, not valid.
+        observed (ObservedPoints, optional): :func:`sample_box_points` of these inputs, when the
+            caller has sampled them already (with ``num_points`` and ``mask_threshold``); refines
+            of several starts on the same detections then sample once.
 
     Returns:
         RigidFit: ``rotations [K, 3, 3]`` (proper), ``translations [K, 3]`` and ``valid [K]``:
@@ -1084,7 +1088,15 @@ def refine_on_depth(
         if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
             raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
         _check_start_pose(turns, torch.zeros(turns.shape[0], 3, dtype=turns.dtype, device=turns.device), turns.shape[0], "turns")
-    observed = sample_box_points(camera_points, mask_probs, boxes, image_index, num_points=num_points, mask_threshold=mask_threshold)
+    if observed is None:
+        observed = sample_box_points(
+            camera_points, mask_probs, boxes, image_index, num_points=num_points, mask_threshold=mask_threshold
+        )
+    elif observed.weights.shape[0] != num or observed.points.shape != (*observed.weights.shape, 3):
+        raise ValueError(
+            f"observed must be sample_box_points of the K={num} detections, got points {tuple(observed.points.shape)} "
+            f"and weights {tuple(observed.weights.shape)}"
+        )
     if num == 0:
         return RigidFit(rotations, translations, torch.zeros(0, dtype=torch.bool, device=rotations.device))
     valid = distinct_pixel_count(observed.pixels, observed.weights) >= min_points

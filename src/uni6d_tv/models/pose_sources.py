@@ -30,6 +30,7 @@ from torch import Tensor
 
 from ..pose import (
     Correspondences,
+    ObservedPoints,
     correspondence_residual,
     cube_rotations,
     depth_residual,
@@ -82,6 +83,8 @@ class PoseInputs(NamedTuple):
         correspondences (Correspondences, optional): the abc head's object coordinates and the
             camera points on the same ``G x G`` RoI grid, ``[K, G*G, 3]`` each, and their weights.
         grid_pixels (Tensor, optional): ``[K, G*G]`` the pixel of each grid cell.
+        observed (ObservedPoints, optional): the depth points inside each box
+            (:func:`~uni6d_tv.pose.sample_box_points`), sampled once for every refinement.
     """
 
     rt_rotations: Tensor
@@ -93,6 +96,7 @@ class PoseInputs(NamedTuple):
     model_points: Optional[Tensor] = None
     correspondences: Optional[Correspondences] = None
     grid_pixels: Optional[Tensor] = None
+    observed: Optional[ObservedPoints] = None
 
 
 class PoseEstimate(NamedTuple):
@@ -166,6 +170,7 @@ class RefinedSource(PoseSource):
         fit = refine_on_depth(
             inputs.model_points, inputs.camera_points, inputs.mask_probs, inputs.boxes, inputs.image_index,
             start.rotations, start.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
+            observed=inputs.observed,
         )  # fmt: skip
         return PoseEstimate(fit.rotations, fit.translations, start.fallback | ~fit.valid)
 
@@ -186,13 +191,15 @@ class AutoSource(PoseSource):
             abc.rotations, abc.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
             turns=cube_rotations(dtype=abc.rotations.dtype, device=abc.rotations.device), recentre=False,
             coarse_iterations=_SEARCH_COARSE_ITERATIONS, correspondences=inputs.correspondences,
-            correspondence_weight=_CORRESPONDENCE_WEIGHT,
+            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed,
         )  # fmt: skip
         poses = [(e.rotations, e.translations) for e in (estimates[s] for s in self.starts_from)]
         poses.append((searched.rotations, searched.translations))
-        observed = sample_box_points(
-            inputs.camera_points, inputs.mask_probs, inputs.boxes, inputs.image_index, mask_threshold=MASK_THRESHOLD
-        )
+        observed = inputs.observed
+        if observed is None:
+            observed = sample_box_points(
+                inputs.camera_points, inputs.mask_probs, inputs.boxes, inputs.image_index, mask_threshold=MASK_THRESHOLD
+            )
         scores = torch.stack([self.score(inputs, observed.points, observed.weights, R, t) for R, t in poses])
         best = scores.argmin(dim=0)
         rows = torch.arange(best.shape[0], device=best.device)

@@ -26,7 +26,7 @@ from ..geometry import (
     rotation_matrix_to_quaternion,
     transform_points,
 )
-from ..pose import Correspondences, pasted_mask_values, roi_grid_pixels, sample_roi_grid
+from ..pose import Correspondences, pasted_mask_values, roi_grid_pixels, sample_box_points, sample_roi_grid
 from .pose_sources import (
     DEFAULT_POSE_SOURCE,
     MASK_THRESHOLD,
@@ -455,10 +455,23 @@ class Uni6DRoIHeads(RoIHeads):
             losses.update(self._forward_abc(mask_features, rois, targets, network_input))
             return result, losses
         rt = self._forward_pose(pose_pooled, rois, targets, network_input)
-        sources = POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)
-        needs_abc = any(source.needs_abc for source in required_sources(sources)) and self.fits_poses
-        coords = self._forward_abc(mask_features, rois, targets, network_input) if needs_abc or self.return_obj_coords else None
-        outputs = self._forward_pose_fit(rt, coords, rois, result, camera_points, image_shapes, original_image_sizes)
+        sources = (POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)) if self.fits_poses else ()
+        needed = required_sources(sources)
+        if self.object_points is None and any(s.needs_model_points for s in needed):
+            raise ValueError(
+                f"pose sources {[s.name for s in needed if s.needs_model_points]} refine the pose against the model "
+                "points: pass object_points=... to the model or its builder"
+            )
+        needs_abc = self.return_obj_coords or any(s.needs_abc for s in needed)
+        coords = self._forward_abc(mask_features, rois, targets, network_input) if needs_abc else None
+        estimates: Dict[str, PoseEstimate] = {}
+        if sources:
+            # geometry in full precision, whatever autocast the network runs under
+            with torch.autocast(rt[0].device.type, enabled=False):
+                refines = any(s.needs_model_points for s in needed)
+                inputs = self._pose_inputs(rt, coords, rois, result, camera_points, image_shapes, original_image_sizes, refines)
+                estimates = estimate_poses(sources, inputs)
+        outputs = self._pose_outputs(rt, estimates)
         if self.return_obj_coords:
             outputs["obj_coords"] = coords
         _scatter_per_image(outputs, rois, result)
@@ -539,30 +552,34 @@ class Uni6DRoIHeads(RoIHeads):
 
     def _pose_inputs(
         self,
-        rt: Tuple[Tensor, Tensor],
+        rt: Tuple[Tensor, Tensor, Tensor],
         coords: Optional[Tensor],
         rois: _RoIs,
         result: List[Dict[str, Tensor]],
         camera_points: Optional[Tensor],
         image_shapes: List[Tuple[int, int]],
         original_image_sizes: Optional[List[Tuple[int, int]]],
+        sample_depth: bool,
     ) -> PoseInputs:
         """What the pose sources read: the boxes and the abc head's grid mapped onto the frames'
-        full-resolution camera points, and the box-local mask probabilities."""
+        full-resolution camera points, the box-local mask probabilities and, with
+        ``sample_depth``, the depth points inside each box that every refinement reads."""
         if camera_points is None:
             raise ValueError(
                 f"pose_source {self.pose_source!r} fits the pose to the frames' depth: pass camera_points, the "
                 "[B, 3, H, W] camera points (x, y, d) of the frames in metres, to the RoI heads (Uni6D.forward does)"
             )
+        camera_points = camera_points.float()
         sizes = original_image_sizes if original_image_sizes is not None else image_shapes
         boxes = torch.cat([resize_boxes(b, shape, size) for b, shape, size in zip(rois.boxes, image_shapes, sizes)])
         image_index = torch.cat(
             [torch.full((b.shape[0],), i, dtype=torch.int64, device=b.device) for i, b in enumerate(rois.boxes)]
         )
-        mask_probs = torch.cat([r["masks"] for r in result])[:, 0]
+        mask_probs = torch.cat([r["masks"] for r in result])[:, 0].float()
         labels = torch.cat(rois.labels)
         correspondences, grid_pixels = None, None
         if coords is not None:
+            coords = coords.float()
             # the abc head's grid: the camera points at its cells' nearest pixels, and the mask
             # probabilities there as the pasted masks have them (what an exported graph reads)
             grid_size = coords.shape[-1]
@@ -572,6 +589,9 @@ class Uni6DRoIHeads(RoIHeads):
             grid_prob = pasted_mask_values(mask_probs, boxes, grid_pixels // width, grid_pixels % width)
             weights = grid_prob * (grid_prob >= MASK_THRESHOLD) * (grid[..., 2] > 0)
             correspondences = Correspondences(coords.flatten(2).transpose(1, 2), grid, weights)
+        observed = None
+        if sample_depth:
+            observed = sample_box_points(camera_points, mask_probs, boxes, image_index, mask_threshold=MASK_THRESHOLD)
         return PoseInputs(
             rt_rotations=rt[0],
             rt_translations=rt[1],
@@ -582,49 +602,28 @@ class Uni6DRoIHeads(RoIHeads):
             model_points=None if self.object_points is None else self.object_points[labels],
             correspondences=correspondences,
             grid_pixels=grid_pixels,
+            observed=observed,
         )
 
-    def _forward_pose_fit(
-        self,
-        rt: Tuple[Tensor, Tensor, Tensor],
-        coords: Optional[Tensor],
-        rois: _RoIs,
-        result: List[Dict[str, Tensor]],
-        camera_points: Optional[Tensor],
-        image_shapes: List[Tuple[int, int]],
-        original_image_sizes: Optional[List[Tuple[int, int]]],
-    ) -> Dict[str, Tensor]:
+    def _pose_outputs(self, rt: Tuple[Tensor, Tensor, Tensor], estimates: Dict[str, PoseEstimate]) -> Dict[str, Tensor]:
         """Every pose output, per RoI: ``pose_source``'s pose, the RT head's, and with
-        ``return_pose_candidates`` each source's."""
+        ``return_pose_candidates`` each source's (``estimates`` is empty where no source but the
+        RT head ran)."""
         rotations, translations, quaternions = rt
         outputs = {"rotations_rt": rotations, "translations_rt": translations}
-        if not self.fits_poses:
-            fallback = torch.zeros(rotations.shape[0], dtype=torch.bool, device=rotations.device)
-            outputs.update(rotations=rotations, translations=translations, quaternions=quaternions, pose_fallback=fallback)
-            return outputs
-        sources = POSE_SOURCES if self.return_pose_candidates else (self.pose_source,)
-        if self.object_points is None and any(s.needs_model_points for s in required_sources(sources)):
-            raise ValueError(
-                f"pose sources {[s.name for s in required_sources(sources) if s.needs_model_points]} refine the pose "
-                "against the model points: pass object_points=... to the model or its builder"
-            )
-        # geometry in full precision, whatever autocast the network runs under
-        with torch.autocast(rotations.device.type, enabled=False):
-            coords = None if coords is None else coords.float()
-            inputs = self._pose_inputs(rt[:2], coords, rois, result, camera_points.float() if camera_points is not None else None,
-                                       image_shapes, original_image_sizes)  # fmt: skip
-            inputs = inputs._replace(mask_probs=inputs.mask_probs.float())
-            estimates: Dict[str, PoseEstimate] = estimate_poses(sources, inputs)
         if self.return_pose_candidates:
             for source in POSE_SOURCES:
                 outputs.update(zip(pose_output_keys(source), estimates[source]))
+        if self.pose_source == "rt":
+            # the RT head's own quaternion, so that "rt" is the head's output bit for bit
+            fallback = torch.zeros(rotations.shape[0], dtype=torch.bool, device=rotations.device)
+            outputs.update(rotations=rotations, translations=translations, quaternions=quaternions, pose_fallback=fallback)
+            return outputs
         chosen = estimates[self.pose_source]
-        # the RT head's own quaternion where it is the pose, so that "rt" is the head's output bit for bit
-        chosen_quaternions = quaternions if self.pose_source == "rt" else rotation_matrix_to_quaternion(chosen.rotations)
         outputs.update(
             rotations=chosen.rotations,
             translations=chosen.translations,
-            quaternions=chosen_quaternions,
+            quaternions=rotation_matrix_to_quaternion(chosen.rotations),
             pose_fallback=chosen.fallback,
         )
         return outputs
