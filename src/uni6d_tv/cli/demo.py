@@ -15,7 +15,7 @@ __all__ = ["add_parser", "settings_from_args", "run"]
 
 _EXAMPLES = """\
 examples:
-  uni6d demo                      # longer: 22 to 29 minutes on 2 idle cores
+  uni6d demo                      # longer: about half an hour on 2 cores
   uni6d demo --quick              # about 3.5 minutes on 2 idle cores, a smaller run
   uni6d demo --out runs/demo --seed 1 --overwrite
   uni6d demo --real-frames ~/YCB_Video_Dataset --real-set keyframe   # your objects, scored on real frames
