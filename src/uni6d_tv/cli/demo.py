@@ -16,7 +16,7 @@ __all__ = ["add_parser", "settings_from_args", "run"]
 _EXAMPLES = """\
 examples:
   uni6d demo                      # longer: about half an hour on 2 cores
-  uni6d demo --quick              # about 3.5 minutes on 2 idle cores, a smaller run
+  uni6d demo --quick              # 3 to 4.5 minutes on 2 cores, a smaller run
   uni6d demo --out runs/demo --seed 1 --overwrite
   uni6d demo --real-frames ~/YCB_Video_Dataset --real-set keyframe   # your objects, scored on real frames
 
@@ -46,7 +46,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="The whole job on a fresh machine: synthetic YCB data, training, evaluation, tables, pictures.",
         examples=_EXAMPLES,
     )
-    parser.add_argument("--quick", action="store_true", help="a smaller run, about 3.5 minutes on 2 idle cores "
+    parser.add_argument("--quick", action="store_true", help="a smaller run, 3 to 4.5 minutes on 2 cores "
                         "(with --real-frames: 64 training images, 6 epochs, 20 real frames)")
     parser.add_argument("--out", metavar="DIR", default="uni6d_demo", help="output folder (default ./uni6d_demo)")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same results (default 0)")
