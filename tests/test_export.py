@@ -219,7 +219,11 @@ def _innermost_library_frame(error):
 
     frames = []
     while error is not None:
-        frames += [f for f in traceback.extract_tb(error.__traceback__) if "uni6d_tv" in f.filename or "torchvision" in f.filename]
+        # by the packages' own folders: a checkout may itself sit in a folder named uni6d_tv
+        packages = ("/uni6d_tv/", "/torchvision/")
+        frames += [f for f in traceback.extract_tb(error.__traceback__) if any(
+            p in f.filename.replace("\\", "/").split("site-packages")[-1] for p in packages
+        )]  # fmt: skip
         error = error.__cause__ or error.__context__
     assert frames, "no uni6d_tv or torchvision frame in the traceback"
     innermost = frames[-1]
