@@ -197,3 +197,12 @@ def test_a_fit_from_few_distinct_pixels_is_a_fallback_even_when_grid_cells_repea
     for source in ("abc", "rt+icp", "abc+icp", "auto"):
         assert estimates[source].fallback.all(), source
         torch.testing.assert_close(estimates[source].rotations, R)
+
+
+def test_every_pose_source_describes_itself_once_for_the_help_texts():
+    from uni6d_tv.models.pose_sources import POSE_SOURCE_REGISTRY, describe_pose_sources
+
+    text = describe_pose_sources()
+    for name, source in POSE_SOURCE_REGISTRY.items():
+        assert source.description, name
+        assert f"{name} ({source.description})" in text

@@ -100,18 +100,29 @@ def pose_source(text: str) -> str:
     return text
 
 
+class _PoseSourceList:
+    """The pose sources with what each does, as ``--pose-source``'s help shows them.
+
+    Read only when the help is shown: the descriptions live with the sources, whose module
+    imports torch, and building the parser must not.
+    """
+
+    def __str__(self) -> str:
+        from ..models.pose_sources import describe_pose_sources
+
+        return describe_pose_sources()
+
+
 def add_pose_source_argument(parser: argparse.ArgumentParser) -> None:
     """``--pose-source``: where the model's poses come from (default: the checkpoint model's)."""
-    parser.add_argument(
+    action = parser.add_argument(
         "--pose-source",
         type=pose_source,
         default=None,
         metavar="SOURCE",
-        help="where the poses come from: rt (the RT head, no post-processing), abc (rigid fit to the abc head's "
-        "object coordinates), rt+icp / abc+icp (refined by ICP against the depth), auto (per detection the best "
-        "of those and of an ICP search from 24 quarter turns, by agreement with the depth and the abc coordinates; "
-        "the slowest); default the model's",
+        help="where the poses come from: %(sources)s; default the model's",
     )
+    action.sources = _PoseSourceList()
 
 
 def add_dataset_arguments(parser: argparse.ArgumentParser, *, split: Optional[str], required: bool = True) -> None:

@@ -51,6 +51,7 @@ __all__ = [
     "POSE_SOURCE_REGISTRY",
     "POSE_SOURCES",
     "DEFAULT_POSE_SOURCE",
+    "describe_pose_sources",
     "pose_output_keys",
     "required_sources",
     "estimate_poses",
@@ -116,9 +117,11 @@ class PoseSource:
         starts_from (tuple[str, ...]): sources whose estimates it reads (computed first).
         needs_abc (bool): it reads the abc head's coordinates (``inputs.correspondences``).
         needs_model_points (bool): it reads ``inputs.model_points``.
+        description (str): what it does, in a few words, for help texts.
     """
 
     name: str = ""
+    description: str = ""
     starts_from: Tuple[str, ...] = ()
     needs_abc: bool = False
     needs_model_points: bool = False
@@ -131,6 +134,7 @@ class RTSource(PoseSource):
     """The RT head's pose (the paper's path)."""
 
     name = "rt"
+    description = "the RT head, no post-processing"
 
     def __call__(self, inputs: PoseInputs, estimates: Dict[str, PoseEstimate]) -> PoseEstimate:
         fallback = torch.zeros(inputs.rt_rotations.shape[0], dtype=torch.bool, device=inputs.rt_rotations.device)
@@ -141,6 +145,7 @@ class ABCSource(PoseSource):
     """A robust rigid fit of the abc head's coordinates to the grid's camera points."""
 
     name = "abc"
+    description = "rigid fit to the abc head's object coordinates"
     starts_from = ("rt",)
     needs_abc = True
 
@@ -162,6 +167,7 @@ class RefinedSource(PoseSource):
     def __init__(self, start: str):
         self.start = start
         self.name = f"{start}+icp"
+        self.description = f"the {start} pose refined on the depth inside the mask"
         self.starts_from = (start,)
         self.needs_abc = start == "abc"
 
@@ -180,6 +186,10 @@ class AutoSource(PoseSource):
     pose turned by each of the 24 quarter turns (:func:`~uni6d_tv.pose.cube_rotations`)."""
 
     name = "auto"
+    description = (
+        "per detection the best of the others and of a refinement from 24 quarter turns, by agreement with "
+        "the depth and the abc coordinates; the slowest"
+    )
     starts_from = ("rt", "abc", "rt+icp", "abc+icp")
     needs_abc = True
     needs_model_points = True
@@ -226,6 +236,11 @@ POSE_SOURCES: Tuple[str, ...] = tuple(POSE_SOURCE_REGISTRY)
 #: correspondences learn the rotation long before the RT head does, and the refinement on the
 #: depth adds the accuracy the grid cannot give.
 DEFAULT_POSE_SOURCE = "abc+icp"
+
+
+def describe_pose_sources() -> str:
+    """Every pose source with its description, one clause each, for help texts."""
+    return ", ".join(f"{source.name} ({source.description})" for source in POSE_SOURCE_REGISTRY.values())
 
 
 def pose_output_keys(source: str) -> Tuple[str, str, str]:
