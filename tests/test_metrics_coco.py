@@ -88,9 +88,10 @@ def test_reset_and_empty_compute():
     "mutate, message",
     [
         (lambda p, t: p.pop("scores"), r"predictions\[0\] lacks the key\(s\) \['scores'\]"),
-        (lambda p, t: t.update(boxes=torch.zeros(1, 5)), r"targets\[0\]\['boxes'\] must be an \[N, 4\]"),
+        (lambda p, t: t.update(boxes=torch.zeros(1, 5)), r"targets\[0\]\['boxes'\] must be \[N, 4\] \(x1, y1, x2, y2\)"),
         (lambda p, t: p.update(masks=torch.zeros(1, 1, 32, 32)), "pixels but"),
-        (lambda p, t: t.update(labels=torch.tensor([1, 2])), r"targets\[0\]\['labels'\] must be a tensor with one entry per box"),
+        (lambda p, t: t.update(labels=torch.tensor([1, 2])), r"targets\[0\]\['labels'\] must be \[N\] with N = 1, one entry per"),
+        (lambda p, t: p.update(labels=torch.tensor([1.0])), r"predictions\[0\]\['labels'\] must be integer class ids"),
     ],
 )
 def test_bad_input_raises_and_records_nothing(mutate, message):

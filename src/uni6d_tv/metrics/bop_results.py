@@ -24,6 +24,7 @@ from torch import Tensor
 
 from .._temporary_files import write_text_atomically
 from ..geometry import ROTATION_TOLERANCE, rotation_error
+from ._inputs import check_instances
 
 __all__ = [
     "BOP_RESULTS_HEADER",
@@ -150,17 +151,9 @@ def bop_results_from_prediction(
     Returns:
         list[BopResult]: one per predicted instance; labels missing from ``obj_ids`` raise.
     """
-    missing = [key for key in ("labels", "scores", "rotations", "translations") if key not in prediction]
-    if missing:
-        raise ValueError(f"prediction lacks the key(s) {missing}; it has {sorted(prediction)}")
+    check_instances(prediction, ("labels", "scores", "rotations", "translations"), "prediction")
     labels = prediction["labels"].tolist()
-    n = len(labels)
     R, t = prediction["rotations"], prediction["translations"]
-    if prediction["scores"].shape != (n,) or R.shape != (n, 3, 3) or t.shape != (n, 3):
-        raise ValueError(
-            f"prediction must hold labels [N], scores [N], rotations [N, 3, 3], translations [N, 3]; got "
-            f"{n}, {tuple(prediction['scores'].shape)}, {tuple(R.shape)}, {tuple(t.shape)}"
-        )
     if obj_ids is not None:
         unknown = sorted(set(labels) - set(obj_ids))
         if unknown:

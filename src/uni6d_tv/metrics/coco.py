@@ -23,7 +23,7 @@ from pycocotools.cocoeval import COCOeval
 from torch import Tensor
 
 from ._distributed import gather_from_all_processes
-from ._inputs import image_id_of
+from ._inputs import check_instances, image_id_of
 from .._temporary_files import write_text_atomically
 
 __all__ = ["COCO_STAT_NAMES", "CocoEvaluator", "bop_coco_results_from_prediction", "write_bop_coco_results"]
@@ -46,25 +46,6 @@ def _rle(masks: Tensor) -> List[Dict[str, Any]]:
     """Run-length encodings of ``[N, H, W]`` bool masks."""
     array = np.asfortranarray(masks.detach().cpu().numpy().astype(np.uint8).transpose(1, 2, 0))
     return mask_utils.encode(array) if len(masks) else []
-
-
-def _check(instances: Mapping[str, Tensor], keys: Sequence[str], what: str) -> int:
-    if not isinstance(instances, Mapping):
-        raise TypeError(f"{what} must be a dict of tensors, got {type(instances).__name__}")
-    missing = [key for key in keys if key not in instances]
-    if missing:
-        raise ValueError(f"{what} lacks the key(s) {missing}; it has {sorted(instances)} and needs {list(keys)}")
-    boxes = instances["boxes"]
-    if not isinstance(boxes, Tensor) or boxes.ndim != 2 or boxes.shape[-1] != 4:
-        got = tuple(boxes.shape) if isinstance(boxes, Tensor) else type(boxes).__name__
-        raise ValueError(f"{what}['boxes'] must be an [N, 4] (x1, y1, x2, y2) tensor, got {got}")
-    n = boxes.shape[0]
-    for key in keys:
-        value = instances[key]
-        if not isinstance(value, Tensor) or value.shape[:1] != (n,):
-            got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
-            raise ValueError(f"{what}['{key}'] must be a tensor with one entry per box (N={n}), got {got}")
-    return n
 
 
 class CocoEvaluator:
@@ -113,8 +94,8 @@ class CocoEvaluator:
         seen = {image["id"] for image in self._images}
         image_ids = []
         for index, (prediction, target) in enumerate(zip(predictions, targets)):
-            _check(prediction, ("boxes", "labels", "scores", *mask_keys), f"predictions[{index}]")
-            _check(target, ("boxes", "labels", *mask_keys), f"targets[{index}]")
+            check_instances(prediction, ("boxes", "labels", "scores", *mask_keys), f"predictions[{index}]")
+            check_instances(target, ("boxes", "labels", *mask_keys), f"targets[{index}]")
             image_id = image_id_of(target, len(self._images) + index)
             if image_id in seen:
                 raise ValueError(f"image_id {image_id} was already evaluated; each image must be added once")
@@ -242,7 +223,8 @@ def bop_coco_results_from_prediction(
         obj_ids (Mapping[int, int], optional): BOP object id of each label (identity by default).
         mask_threshold (float): mask probabilities at or above this are foreground.
     """
-    n = _check(prediction, ("boxes", "labels", "scores"), "prediction")
+    mask_keys = ("masks",) if "masks" in prediction else ()
+    n = check_instances(prediction, ("boxes", "labels", "scores", *mask_keys), "prediction")
     labels = prediction["labels"].tolist()
     if obj_ids is not None:
         unknown = sorted(set(labels) - set(obj_ids))

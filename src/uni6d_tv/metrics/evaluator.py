@@ -26,7 +26,7 @@ from torch import Tensor
 
 from ..datasets.object_models import point_set_diameter
 from ._distributed import gather_from_all_processes
-from ._inputs import image_id_of
+from ._inputs import check_instances, image_id_of
 from .auc import accuracy_below, vocap_auc
 from .pose_errors import DEFAULT_CHUNK_SIZE, _check_chunk_size, add_error, add_s_error, rotation_error, translation_error
 from .report import _SCORES, PoseMetrics, PoseReport
@@ -79,30 +79,6 @@ def match_instances(
             matched[gt_rows[nearest]] = prediction
             free[nearest] = False
     return matched
-
-
-def _check_instances(instances: Mapping[str, Tensor], keys: Sequence[str], what: str) -> int:
-    """Validate one prediction or target dict; returns its number of instances."""
-    if not isinstance(instances, Mapping):
-        raise TypeError(f"{what} must be a dict of tensors, got {type(instances).__name__}")
-    missing = [key for key in keys if key not in instances]
-    if missing:
-        raise ValueError(f"{what} lacks the key(s) {missing}; it has {sorted(instances)} and needs {list(keys)}")
-    for key in keys:
-        if not isinstance(instances[key], Tensor):
-            raise TypeError(f"{what}['{key}'] must be a torch.Tensor, got {type(instances[key]).__name__}")
-    n = instances["labels"].shape[0] if instances["labels"].ndim == 1 else -1
-    expected = {"labels": (n,), "scores": (n,), "rotations": (n, 3, 3), "translations": (n, 3)}
-    for key in keys:
-        if n < 0 or tuple(instances[key].shape) != expected[key]:
-            raise ValueError(
-                f"{what} must hold labels [N], rotations [N, 3, 3], translations [N, 3] (metres)"
-                + (", scores [N]" if "scores" in keys else "")
-                + f"; got {', '.join(f'{k} {tuple(instances[k].shape)}' for k in keys)}"
-            )
-    if instances["labels"].is_floating_point():
-        raise ValueError(f"{what}['labels'] must be integer class ids, got dtype {instances['labels'].dtype}")
-    return n
 
 
 class PoseEvaluator:
@@ -315,8 +291,8 @@ class PoseEvaluator:
         if len(predictions) != len(targets):
             raise ValueError(f"got {len(predictions)} prediction dicts for {len(targets)} targets; one each per image")
         for index, (prediction, target) in enumerate(zip(predictions, targets)):
-            _check_instances(prediction, _PREDICTION_KEYS, f"predictions[{index}]")
-            _check_instances(target, _TARGET_KEYS, f"targets[{index}]")
+            check_instances(prediction, _PREDICTION_KEYS, f"predictions[{index}]")
+            check_instances(target, _TARGET_KEYS, f"targets[{index}]")
             unknown = sorted(set(target["labels"].tolist()) - set(self.model_points))
             if unknown:
                 raise ValueError(
