@@ -39,17 +39,11 @@ BOP_VSD_TAUS = _TENTHS
 
 
 def _paired_inputs(
-    R_pred: Tensor,
-    t_pred: Tensor,
-    R_gt: Tensor,
-    t_gt: Tensor,
-    points: Tensor,
-    sym_R: Tensor,
-    sym_t: Tensor,
-    chunk_size: int,
-) -> Tuple[int, Tensor, Tensor, Tuple[Tensor, Tensor, Tensor, Tensor]]:
+    poses: Sequence[Tensor], points: Tensor, sym_R: Tensor, sym_t: Tensor, chunk_size: int
+) -> Tuple[int, Tensor, Tensor, Tuple[Tensor, ...]]:
     """The checked inputs of MSSD and MSPD: ``N``, the points in float64, the ``[S, P, 3]``
-    symmetric points and the four poses in the points' dtype and device."""
+    symmetric points and the poses ``R_pred, t_pred, R_gt, t_gt`` in the points' dtype and device."""
+    R_pred, t_pred, R_gt, t_gt = poses
     _check_chunk_size(chunk_size)
     n = R_pred.shape[0] if R_pred.ndim == 3 else -1
     if not (
@@ -71,8 +65,7 @@ def _paired_inputs(
         )
     points = points.to(torch.float64)
     symmetric = transform_points(sym_R.to(points), sym_t.to(points), points)  # [S, P, 3]
-    poses = tuple(x.to(points) for x in (R_pred, t_pred, R_gt, t_gt))
-    return n, points, symmetric, poses  # type: ignore[return-value]
+    return n, points, symmetric, tuple(x.to(points) for x in poses)
 
 
 def _blocks(n: int, per_item: int, chunk_size: int) -> Iterable[slice]:
@@ -109,7 +102,7 @@ def mssd_error(
     Returns:
         Tensor: ``[N]`` errors in metres, float64, on ``points``' device.
     """
-    inputs = _paired_inputs(R_pred, t_pred, R_gt, t_gt, points, sym_R, sym_t, chunk_size)
+    inputs = _paired_inputs((R_pred, t_pred, R_gt, t_gt), points, sym_R, sym_t, chunk_size)
     n, points, symmetric, (R_pred, t_pred, R_gt, t_gt) = inputs
     # R*^T (R x + t - t*) = (R*^T R) x + R*^T (t - t*)
     A = R_gt.transpose(-1, -2) @ R_pred
@@ -154,7 +147,7 @@ def mspd_error(
     Returns:
         Tensor: ``[N]`` errors in pixels, float64.
     """
-    inputs = _paired_inputs(R_pred, t_pred, R_gt, t_gt, points, sym_R, sym_t, chunk_size)
+    inputs = _paired_inputs((R_pred, t_pred, R_gt, t_gt), points, sym_R, sym_t, chunk_size)
     n, points, symmetric, (R_pred, t_pred, R_gt, t_gt) = inputs
     K = torch.as_tensor(K).to(points)
     if K.shape not in ((3, 3), (n, 3, 3)):

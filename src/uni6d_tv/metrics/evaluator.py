@@ -37,6 +37,8 @@ _PREDICTION_KEYS = ("labels", "scores", "rotations", "translations")
 _TARGET_KEYS = ("labels", "rotations", "translations")
 _ERROR_KEYS = ("add_s", "add_or_add_s", "translation_error", "rotation_error")
 _RECORD_KEYS = ("image_id", "labels", "matched", "scores", *_ERROR_KEYS)
+# the thresholds of the table: arguments and attributes of PoseEvaluator, fields of PoseReport
+_THRESHOLDS = ("max_threshold", "add_s_threshold", "diameter_fraction", "rotation_threshold", "translation_threshold")
 
 
 def match_instances(
@@ -116,9 +118,16 @@ class PoseEvaluator:
         device (torch.device or str, optional): where errors are computed; defaults to the
             device of ``model_points``.
         dtype (torch.dtype): the precision errors are computed in. As ADD-S recomputes each
-            nearest distance exactly, ``torch.float32`` stays within a few micrometres of
-            ``torch.float64`` for objects a few metres from the camera, at about half the time.
+            nearest distance exactly, ``torch.float32`` stays close to ``torch.float64`` for
+            objects within a camera's working range, and is faster.
     """
+
+    # the thresholds as given, set by __init__ from _THRESHOLDS
+    max_threshold: float
+    add_s_threshold: float
+    diameter_fraction: float
+    rotation_threshold: float
+    translation_threshold: float
 
     def __init__(
         self,
@@ -137,13 +146,9 @@ class PoseEvaluator:
         device: Optional[Union[torch.device, str]] = None,
         dtype: torch.dtype = torch.float32,
     ) -> None:
-        for name, value in (
-            ("max_threshold", max_threshold),
-            ("add_s_threshold", add_s_threshold),
-            ("diameter_fraction", diameter_fraction),
-            ("rotation_threshold", rotation_threshold),
-            ("translation_threshold", translation_threshold),
-        ):
+        arguments = locals()
+        thresholds = {name: arguments[name] for name in _THRESHOLDS}
+        for name, value in thresholds.items():
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
@@ -163,11 +168,8 @@ class PoseEvaluator:
             )
         self.diameters = self._diameters_by_class(diameters)
         self.class_names = self._names_by_class(class_names)
-        self.max_threshold = float(max_threshold)
-        self.add_s_threshold = float(add_s_threshold)
-        self.diameter_fraction = float(diameter_fraction)
-        self.rotation_threshold = float(rotation_threshold)
-        self.translation_threshold = float(translation_threshold)
+        for name, value in thresholds.items():
+            setattr(self, name, float(value))
         self.score_threshold = float(score_threshold)
         self.chunk_size = chunk_size
         self._records: List[Dict[str, Tensor]] = []
@@ -436,9 +438,5 @@ class PoseEvaluator:
             per_class=tuple(per_class),
             pooled=pooled,
             class_mean=mean,
-            max_threshold=self.max_threshold,
-            add_s_threshold=self.add_s_threshold,
-            diameter_fraction=self.diameter_fraction,
-            rotation_threshold=self.rotation_threshold,
-            translation_threshold=self.translation_threshold,
+            **{name: getattr(self, name) for name in _THRESHOLDS},
         )
