@@ -280,8 +280,8 @@ def test_written_targets_give_the_scores_of_no_target_list(two_objects, tmp_path
 def test_uni6d_score_takes_the_targets_beside_the_results_and_warns_of_images_without_estimates(
     synth_test_split, tmp_path, capsys
 ):
-    """0.6.0 scored every image of the split with no warning: the demo's training images
-    counted as misses (issue 24)."""
+    """Without the targets beside the results every image of the split is scored, so the demo's
+    training images would count as misses unwarned (issue 24)."""
     from uni6d_tv.metrics import open_bop_split, write_bop_target_counts
 
     images, _, _ = open_bop_split(synth_test_split, "test")

@@ -56,8 +56,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Score as the parsed arguments say."""
-    from ..metrics import BopScorer, open_bop_split, read_bop_results
-    from ..metrics.bop import BOP_TARGETS_NAME
+    from ..metrics import BOP_TARGETS_NAME, BopScorer, open_bop_split, read_bop_results
 
     errors = tuple(e.strip() for e in args.errors.split(",") if e.strip())
     out = output_folder(args.out, what="score output folder (--out)") if args.out else None
