@@ -121,3 +121,22 @@ def test_the_three_errors_give_the_values_of_the_code_before_the_split(case):
     depth = truth.depth.astype(np.float64)
     vsd = vsd_error(R_pred[0].numpy(), t_pred[0].numpy(), R_gt[0].numpy(), t_gt[0].numpy(), depth, K2, model.mesh, model.diameter)
     assert vsd.tolist() == pytest.approx(VSD, rel=1e-12)
+
+
+# the public names of uni6d_tv.metrics.bop before the split (its __all__ at e306218)
+NAMES_BEFORE_THE_SPLIT = (
+    "BOP_ERROR_TYPES BOP_VSD_DELTA BOP_VSD_TAUS BOP_VSD_THRESHOLDS BOP_MSSD_THRESHOLDS BOP_MSPD_THRESHOLDS "
+    "BOP_MSPD_REFERENCE_WIDTH BOP_MAX_SYM_DISC_STEP BOP_VISIB_GT_MIN BOP_TARGETS_NAME symmetry_transforms mssd_error "
+    "mspd_error vsd_error BopImage read_bop_target_counts write_bop_target_counts load_bop_images open_bop_split "
+    "BopScorer BopObjectScores BopScores"
+).split()
+
+
+def test_every_name_stays_importable_from_metrics_bop_and_metrics():
+    import uni6d_tv.metrics as metrics
+    import uni6d_tv.metrics.bop as bop
+
+    assert sorted(bop.__all__) == sorted(NAMES_BEFORE_THE_SPLIT)
+    assert set(bop.__all__) <= set(metrics.__all__)
+    for name in NAMES_BEFORE_THE_SPLIT:
+        assert getattr(bop, name) is getattr(metrics, name), name
