@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from .geometry import backproject, check_intrinsics, depth_normals, pixel_grid, sinusoidal_position_encoding
-from .tv_tensors import RGBDFrame
+from .tv_tensors import FRAME_LAYOUT, FrameLayout, RGBDFrame
 
 __all__ = ["FrameLayout", "FRAME_LAYOUT", "ChannelConfig", "encode_rgbd", "network_input", "frame_points"]
 
@@ -35,39 +35,6 @@ MAX_REFERENCE_SIZE = 100_000
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-class FrameLayout:
-    """Channel layout of an ``encode_rgbd`` frame, ``[8, H, W]`` float32.
-
-    ====== ======= ===============================================================
-    index  name    value
-    ====== ======= ===============================================================
-    0-2    red..   RGB in [0, 1]
-    3      depth   metric depth d (metres), 0 where missing
-    4      u       the pixel's original column in the captured image
-    5      v       the pixel's original row in the captured image
-    6      x       ``(u - cx) d / fx`` with the original K (metres), 0 where missing
-    7      y       ``(v - cy) d / fy`` with the original K (metres), 0 where missing
-    ====== ======= ===============================================================
-
-    ``(x, y, depth)`` is the pixel's camera point, wherever augmentation moved the pixel.
-    Channels 3-7 are *geometry*: they are resampled nearest, never interpolated.
-    """
-
-    names: Tuple[str, ...] = ("red", "green", "blue", "depth", "u", "v", "x", "y")
-    rgb = slice(0, 3)
-    depth = 3
-    uv = slice(4, 6)
-    xy = slice(6, 8)
-    geometry = slice(3, 8)
-
-    @property
-    def num_channels(self) -> int:
-        return len(self.names)
-
-
-FRAME_LAYOUT = FrameLayout()
 
 
 @dataclass(frozen=True)
