@@ -17,7 +17,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 import torch
 from torch import Tensor
 
-from .object_models import _subsample
+from ..models.object_points import resample_points
 
 __all__ = ["DatasetClasses"]
 
@@ -104,6 +104,6 @@ class DatasetClasses:
                 raise ValueError(f"label_map maps object {obj_id} to label {label}; labels start at 1 (0 is background)")
             points = self.points[label]
             if points.shape[0] != num_points:
-                points = torch.from_numpy(_subsample(points.numpy(), num_points, seed=obj_id))
+                points = resample_points(points, num_points, seed=obj_id)
             out[label] = points
         return out

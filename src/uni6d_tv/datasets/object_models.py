@@ -28,6 +28,7 @@ from scipy.spatial import ConvexHull, QhullError
 from torch import Tensor
 
 from ..geometry import ROTATION_TOLERANCE, rotation_error
+from ..models.object_points import resample_points
 from .files import int_keyed, read_json, require_file
 
 __all__ = [
@@ -106,13 +107,6 @@ def sample_surface_points(mesh: trimesh.Trimesh, num_points: int, seed: int = 0)
         raise ValueError(f"num_points must be positive, got {num_points}")
     points, _ = trimesh.sample.sample_surface(mesh, int(num_points), seed=seed)
     return np.asarray(points, dtype=np.float32)
-
-
-def _subsample(points: np.ndarray, num_points: int, seed: int) -> np.ndarray:
-    """Deterministic subset (or, for short sets, repetition) of ``points``."""
-    rng = np.random.default_rng(seed)
-    index = rng.choice(len(points), size=num_points, replace=num_points > len(points))
-    return np.asarray(points[np.sort(index)], dtype=np.float32)
 
 
 def load_mesh(path: Path, *, scale: float = 1.0, textures: bool = False) -> trimesh.Trimesh:
@@ -539,7 +533,7 @@ def load_ycbv_models(
         if mesh is not None:
             points = sample_surface_points(mesh, num_points, seed=seed + obj_id)
         else:
-            points = _subsample(eval_points, num_points, seed=seed + obj_id)
+            points = resample_points(torch.as_tensor(eval_points), num_points, seed=seed + obj_id).numpy()
         models.append(
             ObjectModel(
                 obj_id=obj_id,

@@ -13,7 +13,23 @@ from typing import Sequence, Tuple
 import torch
 from torch import nn, Tensor
 
-__all__ = ["RTPredictor", "ABCPredictor"]
+__all__ = ["RTPredictor", "ABCPredictor", "ROTATION_REPRESENTATIONS", "rotation_size"]
+
+#: the RT predictor's rotation outputs and the numbers of values each regresses per class
+ROTATION_REPRESENTATIONS = {"quaternion": 4, "6d": 6}
+
+
+def rotation_size(rotation_representation: str) -> int:
+    """The values per class of ``rotation_representation``, one of :data:`ROTATION_REPRESENTATIONS`.
+
+    Raises:
+        ValueError: another representation.
+    """
+    if rotation_representation not in ROTATION_REPRESENTATIONS:
+        raise ValueError(
+            f"rotation_representation must be one of {list(ROTATION_REPRESENTATIONS)}, got {rotation_representation!r}"
+        )
+    return ROTATION_REPRESENTATIONS[rotation_representation]
 
 
 class RTPredictor(nn.Module):
@@ -46,8 +62,6 @@ class RTPredictor(nn.Module):
             ``"6d"`` (``[K, C, 6]``). The RoI heads read which from the last dimension.
     """
 
-    _ROTATION_SIZES = {"quaternion": 4, "6d": 6}
-
     def __init__(
         self,
         in_channels: int,
@@ -58,10 +72,7 @@ class RTPredictor(nn.Module):
         rotation_representation: str = "quaternion",
     ):
         super().__init__()
-        if rotation_representation not in self._ROTATION_SIZES:
-            raise ValueError(
-                f"rotation_representation must be one of {list(self._ROTATION_SIZES)}, got {rotation_representation!r}"
-            )
+        size = rotation_size(rotation_representation)
         mean = torch.as_tensor(translation_mean, dtype=torch.float32)
         scale = torch.as_tensor(translation_scale, dtype=torch.float32)
         if mean.shape != (3,) or scale.shape != (3,) or not bool((scale > 0).all()):
@@ -71,7 +82,6 @@ class RTPredictor(nn.Module):
             )
         self.num_classes = num_classes
         self.rotation_representation = rotation_representation
-        size = self._ROTATION_SIZES[rotation_representation]
         # the quaternion layer keeps its name with either representation: checkpoints load as before
         self.quaternion = nn.Linear(in_channels, num_classes * size)
         self.translation = nn.Linear(in_channels, num_classes * 3)
@@ -98,7 +108,7 @@ class RTPredictor(nn.Module):
         """
         x = x.flatten(start_dim=1)
         # float32 from here whatever autocast ran the layers in: unit norm and millimetres need it
-        size = self._ROTATION_SIZES[self.rotation_representation]
+        size = ROTATION_REPRESENTATIONS[self.rotation_representation]
         rotations = self.quaternion(x).float().view(-1, self.num_classes, size)
         if self.rotation_representation == "quaternion":
             rotations = rotations / rotations.norm(dim=-1, keepdim=True).clamp_min(1e-12)

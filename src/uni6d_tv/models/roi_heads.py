@@ -1,8 +1,9 @@
 """Uni6D's RoI heads: Mask R-CNN's box and mask branches plus the RT and abc heads.
 
-The free functions compute the pose losses and their targets; :class:`Uni6DRoIHeads` wires
-them into torchvision's :class:`~torchvision.models.detection.roi_heads.RoIHeads` flow, split
-into ``_forward_box``, ``_forward_mask``, ``_forward_pose`` and ``_forward_abc``.
+:class:`Uni6DRoIHeads` wires the pose heads and their losses (:mod:`uni6d_tv.models.losses`)
+into torchvision's :class:`~torchvision.models.detection.roi_heads.RoIHeads` flow, split into
+``_forward_box``, ``_forward_mask``, ``_forward_pose`` and ``_forward_abc``; the pose sources
+(:mod:`uni6d_tv.models.pose_sources`) turn the heads' outputs into the inference poses.
 
 Convention: poses map object to camera, ``x_cam = R x_obj + t``, with ``t`` in metres in the
 OpenCV camera frame; quaternions are ``(w, x, y, z)``; object coordinates and model points are
@@ -10,23 +11,18 @@ OpenCV camera frame; quaternions are ``(w, x, y, z)``; object coordinates and mo
 """
 
 import contextlib
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn, Tensor
 from torchvision.models.detection.roi_heads import fastrcnn_loss, maskrcnn_inference, maskrcnn_loss, RoIHeads
+from torchvision.models.detection.transform import resize_boxes
 from torchvision.ops import roi_align
 
-from torchvision.models.detection.transform import resize_boxes
-
-from ..geometry import (
-    quaternion_to_rotation_matrix,
-    rotation_6d_to_matrix,
-    rotation_matrix_to_quaternion,
-    transform_points,
-)
+from ..geometry import quaternion_to_rotation_matrix, rotation_6d_to_matrix, rotation_matrix_to_quaternion
 from ..pose import Correspondences, pasted_mask_values, roi_grid_pixels, sample_box_points, sample_roi_grid
+from .losses import loss_abc, loss_rt
+from .options import check_abc_rois_per_image, check_pose_source
 from .pose_sources import (
     DEFAULT_POSE_SOURCE,
     MASK_THRESHOLD,
@@ -37,136 +33,10 @@ from .pose_sources import (
     pose_output_keys,
     required_sources,
 )
+from .module_subclass import module_as_subclass
 from .validation import check_object_points, check_targets
 
-__all__ = ["loss_rt", "loss_abc", "project_obj_coords_on_boxes", "Uni6DRoIHeads"]
-
-
-def _zero_loss(*predictions: Tensor) -> Tensor:
-    """A zero that is still connected to the graph, so backward reaches every head."""
-    return sum(p.sum() for p in predictions) * 0.0
-
-
-def loss_rt(
-    rotations: Tensor,
-    translations: Tensor,
-    gt_rotations: Tensor,
-    gt_translations: Tensor,
-    model_points: Tensor,
-    symmetric: Optional[Tensor] = None,
-) -> Tensor:
-    """The RT head's loss: ADD, or ADD-S for symmetric objects, averaged over RoIs.
-
-    ADD is the mean distance between the model points under the predicted and the true pose,
-    ``mean_p ||(R p + t) - (R_gt p + t_gt)||``. ADD-S, for objects whose symmetries make
-    several poses equally right, is the mean distance from each truly placed point to the
-    nearest predicted one, ``mean_p min_q ||(R_gt p + t_gt) - (R q + t)||``.
-
-    Args:
-        rotations (Tensor): ``[K, 3, 3]`` predicted rotations.
-        translations (Tensor): ``[K, 3]`` predicted translations (metres).
-        gt_rotations (Tensor): ``[K, 3, 3]`` true rotations.
-        gt_translations (Tensor): ``[K, 3]`` true translations (metres).
-        model_points (Tensor): ``[K, P, 3]`` each RoI's object model points (metres, model frame).
-        symmetric (Tensor, optional): ``[K]`` bool, True where ADD-S is used; default all False.
-
-    Returns:
-        Tensor: scalar loss in metres; 0 (connected to the graph) when ``K == 0``.
-    """
-    num_rois = rotations.shape[0]
-    if rotations.shape != (num_rois, 3, 3) or translations.shape != (num_rois, 3):
-        raise ValueError(
-            f"expected rotations [K, 3, 3] and translations [K, 3], got {tuple(rotations.shape)} and "
-            f"{tuple(translations.shape)}"
-        )
-    if model_points.ndim != 3 or model_points.shape[0] != num_rois or model_points.shape[-1] != 3:
-        raise ValueError(f"model_points must be [K={num_rois}, P, 3], got {tuple(model_points.shape)}")
-    if num_rois == 0:
-        return _zero_loss(rotations, translations)
-    if symmetric is None:
-        symmetric = torch.zeros(num_rois, dtype=torch.bool, device=rotations.device)
-    predicted = transform_points(rotations, translations, model_points)
-    true = transform_points(gt_rotations.to(rotations), gt_translations.to(translations), model_points)
-    distances = (predicted - true).norm(dim=-1).mean(dim=-1)
-    if symmetric.any():
-        index = torch.where(symmetric)[0]
-        true_sym, predicted_sym = true[index], predicted[index]
-        # only the nearest point's distance carries a gradient, so the [S, P, P] distances are
-        # found without autograd (exact, non-matmul cdist: zero distances stay exact) and the
-        # nearest points' distances recomputed with it; cdist's backward would cost more
-        with torch.no_grad():
-            nearest = torch.cdist(true_sym, predicted_sym, compute_mode="donot_use_mm_for_euclid_dist").argmin(dim=-1)
-        matched = predicted_sym.gather(1, nearest[..., None].expand(-1, -1, 3))
-        distances = distances.index_put((index,), (true_sym - matched).norm(dim=-1).mean(dim=-1))
-    return distances.mean()
-
-
-def project_obj_coords_on_boxes(
-    obj_coords: Tensor, gt_masks: Tensor, boxes: Tensor, matched_idxs: Tensor, M: int
-) -> Tuple[Tensor, Tensor]:
-    """Crop and resize one image's object-coordinate map to RoI grids, one instance per RoI.
-
-    Like torchvision's ``project_masks_on_boxes``, this samples the image inside each box with
-    ``roi_align``. Coordinates are pooled only over the matched instance's own mask (pooling
-    ``coords * mask`` and ``mask`` and dividing), so a cell on the object's boundary never
-    blends in the coordinates of the background or of a neighbouring object.
-
-    Args:
-        obj_coords (Tensor): ``[3, H, W]`` object coordinates of the object seen at each pixel.
-        gt_masks (Tensor): ``[N, H, W]`` instance masks.
-        boxes (Tensor): ``[K, 4]`` RoIs ``(x1, y1, x2, y2)`` in image pixels.
-        matched_idxs (Tensor): ``[K]`` index of each RoI's instance in ``gt_masks``.
-        M (int): side of the RoI grid.
-
-    Returns:
-        tuple[Tensor, Tensor]: coordinates ``[K, 3, M, M]`` and a ``[K, M, M]`` bool mask of the
-        grid cells that lie on the instance (at least half covered by its mask).
-    """
-    masks = gt_masks[:, None].to(boxes)
-    weighted = torch.cat((obj_coords.to(boxes)[None] * masks, masks), dim=1)
-    rois = torch.cat((matched_idxs.to(boxes)[:, None], boxes), dim=1)
-    pooled = roi_align(weighted, rois, (M, M), 1.0)
-    coverage = pooled[:, 3]
-    coords = pooled[:, :3] / coverage[:, None].clamp_min(1e-6)
-    return coords, coverage >= 0.5
-
-
-def loss_abc(
-    coord_preds: Tensor,
-    proposals: Sequence[Tensor],
-    gt_obj_coords: Sequence[Tensor],
-    gt_masks: Sequence[Tensor],
-    matched_idxs: Sequence[Tensor],
-) -> Tensor:
-    """The abc head's loss: L1 between predicted and true object coordinates.
-
-    Only the grid cells on each RoI's own instance count (see
-    :func:`project_obj_coords_on_boxes`); background and other objects' pixels do not.
-
-    Args:
-        coord_preds (Tensor): ``[K, 3, M, M]`` predicted coordinates of each positive RoI's class.
-        proposals (list[Tensor]): per image, ``[K_i, 4]`` positive RoIs (``sum K_i = K``).
-        gt_obj_coords (list[Tensor]): per image, ``[3, H, W]`` object-coordinate map.
-        gt_masks (list[Tensor]): per image, ``[N_i, H, W]`` instance masks.
-        matched_idxs (list[Tensor]): per image, ``[K_i]`` instance index of each RoI.
-
-    Returns:
-        Tensor: scalar mean absolute error in metres over the foreground cells; 0 (connected
-        to the graph) when there are none.
-    """
-    M = coord_preds.shape[-1]
-    projected = [
-        project_obj_coords_on_boxes(c, m, p, i, M)
-        for c, m, p, i in zip(gt_obj_coords, gt_masks, proposals, matched_idxs)
-    ]
-    if not projected:
-        return _zero_loss(coord_preds)
-    targets = torch.cat([coords for coords, _ in projected])
-    foreground = torch.cat([fg for _, fg in projected])
-    if not foreground.any():
-        return _zero_loss(coord_preds)
-    predicted = coord_preds.permute(0, 2, 3, 1)[foreground]
-    return F.l1_loss(predicted, targets.permute(0, 2, 3, 1)[foreground].to(predicted))
+__all__ = ["Uni6DRoIHeads"]
 
 
 def _gather_matched(targets: List[Dict[str, Tensor]], matched_idxs: List[Tensor], key: str) -> Tensor:
@@ -257,12 +127,14 @@ class Uni6DRoIHeads(RoIHeads):
     ``return_pose_candidates`` every source's pose is returned as well, under
     :func:`~uni6d_tv.models.pose_sources.pose_output_keys`.
 
-    The first arguments are :class:`~torchvision.models.detection.roi_heads.RoIHeads`'s.
+    The first arguments are :class:`~torchvision.models.detection.roi_heads.RoIHeads`'s; the
+    pose heads' follow as keywords (:meth:`extend` adds them to an existing ``RoIHeads``).
 
     Args:
         rt_head (nn.Module): shared layers on the box RoI-pooled features.
         rt_predictor (nn.Module): maps ``rt_head``'s output to per-class quaternions
-            ``[K, C, 4]`` (or 6D rotations ``[K, C, 6]``) and translations ``[K, C, 3]`` (see :class:`~uni6d_tv.models.heads.RTPredictor`).
+            ``[K, C, 4]`` (or 6D rotations ``[K, C, 6]``) and translations ``[K, C, 3]`` (see
+            :class:`~uni6d_tv.models.heads.RTPredictor`).
         abc_head (nn.Module): convolutions on the mask RoI-pooled features.
         abc_predictor (nn.Module): maps ``abc_head``'s output to per-class coordinates
             ``[K, C, 3, M, M]`` (see :class:`~uni6d_tv.models.heads.ABCPredictor`).
@@ -300,19 +172,7 @@ class Uni6DRoIHeads(RoIHeads):
         mask_roi_pool: nn.Module,
         mask_head: nn.Module,
         mask_predictor: nn.Module,
-        *,
-        rt_head: nn.Module,
-        rt_predictor: nn.Module,
-        abc_head: nn.Module,
-        abc_predictor: nn.Module,
-        symmetric: Tensor,
-        object_points: Optional[Tensor] = None,
-        return_obj_coords: bool = False,
-        rt_input_channels: Sequence[int] = (),
-        abc_input_channels: Sequence[int] = (),
-        abc_rois_per_image: Optional[int] = None,
-        pose_source: Optional[str] = None,
-        return_pose_candidates: bool = False,
+        **pose_heads: Any,
     ):
         super().__init__(
             box_roi_pool,
@@ -330,6 +190,41 @@ class Uni6DRoIHeads(RoIHeads):
             mask_head=mask_head,
             mask_predictor=mask_predictor,
         )
+        self._add_pose_heads(**pose_heads)
+
+    @classmethod
+    def extend(cls, roi_heads: RoIHeads, **pose_heads) -> "Uni6DRoIHeads":
+        """torchvision's Mask R-CNN ``roi_heads`` with the pose heads added, as ``MaskRCNN``
+        adds its mask head to the RoI heads that ``FasterRCNN`` builds.
+
+        The result holds ``roi_heads``' own modules and settings (its box and mask branches,
+        matcher, sampler, thresholds), not copies; ``roi_heads`` is not to be used after.
+
+        Args:
+            roi_heads (RoIHeads): Mask R-CNN RoI heads (with ``mask_roi_pool``, ``mask_head``
+                and ``mask_predictor``).
+            **pose_heads: the keyword arguments of the constructor (``rt_head``, ...).
+        """
+        heads = module_as_subclass(roi_heads, cls)
+        heads._add_pose_heads(**pose_heads)
+        return heads
+
+    def _add_pose_heads(
+        self,
+        *,
+        rt_head: nn.Module,
+        rt_predictor: nn.Module,
+        abc_head: nn.Module,
+        abc_predictor: nn.Module,
+        symmetric: Tensor,
+        object_points: Optional[Tensor] = None,
+        return_obj_coords: bool = False,
+        rt_input_channels: Sequence[int] = (),
+        abc_input_channels: Sequence[int] = (),
+        abc_rois_per_image: Optional[int] = None,
+        pose_source: Optional[str] = None,
+        return_pose_candidates: bool = False,
+    ) -> None:
         if not self.has_mask():
             raise ValueError(
                 "Uni6DRoIHeads needs mask_roi_pool, mask_head and mask_predictor (the abc head shares the mask RoIs)"
@@ -339,9 +234,7 @@ class Uni6DRoIHeads(RoIHeads):
         self.abc_head = abc_head
         self.abc_predictor = abc_predictor
         self.return_obj_coords = return_obj_coords
-        if abc_rois_per_image is not None and abc_rois_per_image < 1:
-            raise ValueError(f"abc_rois_per_image must be None (all positive RoIs) or >= 1, got {abc_rois_per_image}")
-        self.abc_rois_per_image = abc_rois_per_image
+        self.abc_rois_per_image = check_abc_rois_per_image(abc_rois_per_image)
         self.rt_input_channels = list(rt_input_channels)
         self.abc_input_channels = list(abc_input_channels)
         self.register_buffer("symmetric", symmetric.to(torch.bool))
@@ -361,8 +254,7 @@ class Uni6DRoIHeads(RoIHeads):
 
     @pose_source.setter
     def pose_source(self, value: Optional[str]) -> None:
-        if value is not None and value not in POSE_SOURCES:
-            raise ValueError(f"pose_source must be one of {list(POSE_SOURCES)}, got {value!r}")
+        check_pose_source(value)
         #: the pose source set by the user, or None for the default (:attr:`pose_source`)
         self.requested_pose_source = value
 

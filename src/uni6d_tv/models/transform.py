@@ -13,6 +13,7 @@ from torchvision import _is_tracing
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from ..frame import FRAME_LAYOUT, ChannelConfig, network_input
+from .module_subclass import module_as_subclass
 from .validation import check_frame
 
 __all__ = ["Uni6DTransform", "nearest_indices", "resize_nearest"]
@@ -99,6 +100,24 @@ class Uni6DTransform(GeneralizedRCNNTransform):
     ):
         mean, std = list(channels.image_mean), list(channels.image_std)
         super().__init__(min_size, max_size, mean, std, size_divisible, fixed_size, **kwargs)
+        self._set_channels(channels)
+
+    @classmethod
+    def extend(cls, transform: GeneralizedRCNNTransform, channels: ChannelConfig) -> "Uni6DTransform":
+        """torchvision's detection ``transform`` (its sizes and settings, not copies) made to
+        take frames and derive the network input of ``channels``, normalised with their
+        statistics; ``transform`` is not to be used after.
+
+        Args:
+            transform (GeneralizedRCNNTransform): e.g. the one ``MaskRCNN`` builds.
+            channels (ChannelConfig): the network input channels and their normalisation.
+        """
+        extended = module_as_subclass(transform, cls)
+        extended.image_mean, extended.image_std = list(channels.image_mean), list(channels.image_std)
+        extended._set_channels(channels)
+        return extended
+
+    def _set_channels(self, channels: ChannelConfig) -> None:
         self.channels = channels
         # PE and normals (the last channels) are already unit-scale (mean 0, std 1), so only
         # the channels before them are normalised: it saves a pass over most of the input
