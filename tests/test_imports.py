@@ -80,7 +80,7 @@ def test_builders_and_kernels_register_once_torchvision_is_loaded(code):
         "print(json.dumps([torchvision.models.get_model_builder('uni6d_resnet50_fpn').__module__,"
         f" RGBDFrame in _KERNEL_REGISTRY[F.resize], {_loaded(LIBRARY)}]))"
     )
-    assert _run(code + "\n" + check) == ["uni6d_tv.models.uni6d", True, []]
+    assert _run(code + "\n" + check) == ["uni6d_tv.models.builders", True, []]
 
 
 def test_every_public_name_imports():
@@ -108,3 +108,83 @@ def test_a_name_shared_with_its_submodule_means_the_name():
         "print(json.dumps([type(v).__name__ for v in (evaluate, predict, checkpoint)] + [T.__name__]))"
     )
     assert kinds == ["function", "function", "module", "uni6d_tv.transforms"]
+
+
+# --- the import graph of src/ ------------------------------------------------------------------
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(SRC).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph() -> dict:
+    """Module -> the package modules it imports, at any level of its code (function-level
+    imports and ``if TYPE_CHECKING:`` blocks included): ``from . import x`` and ``from .x
+    import y`` resolved against the module's package, each name that is a submodule counted
+    as that submodule."""
+    import ast
+
+    paths = {_module_name(p): p for p in (SRC / "uni6d_tv").rglob("*.py")}
+    graph = {}
+    for name, path in paths.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        imported = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
+                module = ".".join(base + ([node.module] if node.module else []))
+                targets = [module] + [f"{module}.{alias.name}" for alias in node.names]
+            else:
+                continue
+            imported.update(t for t in targets if t in paths and t != name)
+        graph[name] = imported
+    return graph
+
+
+def _cycles(graph: dict) -> list:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index, low, stack, on_stack, components = {}, {}, [], set(), []
+
+    def visit(node):
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for successor in sorted(graph[node]):
+            if successor not in index:
+                visit(successor)
+                low[node] = min(low[node], low[successor])
+            elif successor in on_stack:
+                low[node] = min(low[node], index[successor])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                components.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return components
+
+
+def test_the_import_graph_finds_relative_and_function_level_imports():
+    graph = _import_graph()
+    assert "uni6d_tv.frame" in graph["uni6d_tv"]  # under if TYPE_CHECKING:, relative
+    assert "uni6d_tv.models.roi_heads" in graph["uni6d_tv.models"]  # from .roi_heads import ...
+    assert "uni6d_tv.geometry" in graph["uni6d_tv.frame"]  # from .geometry import ...
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_src_has_no_import_circle():
+    """No two modules of src/uni6d_tv import each other, directly or through others; a circle
+    makes the import order matter and a partly initialised module reachable."""
+    cycles = _cycles(_import_graph())
+    assert not cycles, "import circles in src/uni6d_tv:\n" + "\n".join(" <-> ".join(c) for c in cycles)

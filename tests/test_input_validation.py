@@ -168,6 +168,12 @@ def test_float64_frame_names_the_dtype(model, sample):
         model.train()
 
 
+def test_integer_frame_is_refused_at_the_entry(model, sample):
+    frame, target = sample
+    with pytest.raises(TypeError, match=r"images\[0\] must be a floating-point frame"):
+        model([frame.to(torch.uint8)], [target])
+
+
 def test_non_finite_frame_is_refused(model, sample):
     frame, target = sample
     broken = frame.clone()

@@ -329,9 +329,9 @@ def test_transform_multiscale_min_size():
     assert transform([frame])[0].tensors.shape[-2:] == (48, 64)  # eval uses the last
 
 
-def test_transform_refuses_wrong_channels_and_integer_frames():
+def test_transform_refuses_wrong_channels():
+    """The model checks its frames at entry (tests/test_input_validation.py); the transform
+    alone still names the layout through network_input's own check."""
     transform = Uni6DTransform(24, 32, ChannelConfig())
     with pytest.raises(ValueError, match="red, green, blue, depth, u, v, x, y"):
         transform([torch.rand(4, 24, 32)])
-    with pytest.raises(TypeError, match="floating"):
-        transform([torch.zeros(8, 24, 32, dtype=torch.uint8)])

@@ -8,7 +8,7 @@ out-of-range value is refused with a message that names the option and what was 
 import math
 import numbers
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple, Union
 
 import numpy as np
@@ -82,7 +82,8 @@ def check_abc_rois_per_image(value: Optional[int]) -> Optional[int]:
     """``value`` if it is None (every positive RoI) or an int in ``[1, MAX_COUNT]``, else a ValueError."""
     if value is not None and not (_is_int(value) and 1 <= value <= MAX_COUNT):
         raise ValueError(
-            f"abc_rois_per_image must be None (all positive RoIs) or >= 1 (at most {MAX_COUNT}), got {value!r}"
+            f"abc_rois_per_image={value!r} is out of range: expected None (all positive RoIs) or an int in "
+            f"[1, {MAX_COUNT}]"
         )
     return value
 
@@ -93,10 +94,19 @@ def _is_int(value: Any) -> bool:
 
 def _count(name: str, value: Any, high: int, meaning: str) -> int:
     if not _is_int(value):
-        raise TypeError(f"{name} must be an int ({meaning}), got {type(value).__name__} {value!r}")
+        raise TypeError(f"{name}={value!r} must be an int ({meaning})")
     if not 1 <= value <= high:
-        raise ValueError(f"{name} must be in [1, {high}] ({meaning}), got {value}")
+        raise ValueError(f"{name}={value!r} is out of range: expected an int in [1, {high}] ({meaning})")
     return int(value)
+
+
+def _widths(name: str, value: Any) -> Tuple[int, ...]:
+    expected = f"a non-empty list of up to {MAX_CONV_LAYERS} ints in [1, {MAX_CONV_WIDTH}] (convolution widths)"
+    if not isinstance(value, Sequence) or isinstance(value, str) or not all(_is_int(w) for w in value):
+        raise TypeError(f"{name}={value!r} must be {expected}")
+    if not 1 <= len(value) <= MAX_CONV_LAYERS or not all(1 <= w <= MAX_CONV_WIDTH for w in value):
+        raise ValueError(f"{name}={value!r} is out of range: expected {expected}")
+    return tuple(int(w) for w in value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -165,27 +175,10 @@ class Uni6DOptions:
         for name in ("return_obj_coords", "return_pose_candidates", "rt_input_geometry", "abc_input_colour"):
             value = getattr(self, name)
             if not isinstance(value, (bool, np.bool_)):
-                raise TypeError(f"{name} must be True or False, got {type(value).__name__} {value!r}")
+                raise TypeError(f"{name}={value!r} must be True or False")
             store(name, bool(value))
         check_pose_source(self.pose_source)
         rotation_size(self.rotation_representation)
         check_abc_rois_per_image(self.abc_rois_per_image)
-        widths = tuple(self.mask_head_layers) if isinstance(self.mask_head_layers, Sequence) else ()
-        size = self.representation_size
-        if not (
-            _is_int(size)
-            and 1 <= size <= MAX_WIDTH
-            and 1 <= len(widths) <= MAX_CONV_LAYERS
-            and all(_is_int(w) and 1 <= w <= MAX_CONV_WIDTH for w in widths)
-        ):
-            raise ValueError(
-                f"representation_size must be >= 1 (at most {MAX_WIDTH}) and mask_head_layers a non-empty sequence "
-                f"of up to {MAX_CONV_LAYERS} positive widths (each at most {MAX_CONV_WIDTH}), got {size!r} and "
-                f"{self.mask_head_layers!r}"
-            )
-        store("mask_head_layers", tuple(int(w) for w in widths))
-
-    @classmethod
-    def names(cls) -> Tuple[str, ...]:
-        """The option names, as ``Uni6D`` and its builders take them as keywords."""
-        return tuple(f.name for f in fields(cls))
+        store("representation_size", _count("representation_size", self.representation_size, MAX_WIDTH, "FC width"))
+        store("mask_head_layers", _widths("mask_head_layers", self.mask_head_layers))

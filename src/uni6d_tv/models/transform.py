@@ -1,6 +1,6 @@
 """Uni6D's input transform: frame -> network channels, normalisation, resizing, batching.
 
-Convention: images are ``encode_rgbd`` frames (``uni6d_tv.FRAME_LAYOUT``); targets follow
+Convention: images are ``encode_rgbd`` frames (:class:`~uni6d_tv.tv_tensors.FrameLayout`); targets follow
 torchvision plus ``rotations`` / ``translations`` (object to camera, metres), which resizing
 leaves alone, and ``obj_coords``, a per-pixel map resized with the image.
 """
@@ -14,7 +14,6 @@ from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from ..frame import FRAME_LAYOUT, ChannelConfig, network_input
 from .module_subclass import module_as_subclass
-from .validation import check_frame
 
 __all__ = ["Uni6DTransform", "nearest_indices", "resize_nearest"]
 
@@ -66,9 +65,9 @@ def resize_nearest(values: Tensor, size: Sequence[Union[int, Tensor]]) -> Tensor
 class Uni6DTransform(GeneralizedRCNNTransform):
     """torchvision's detection transform for ``encode_rgbd`` frames.
 
-    For each ``[8, H, W]`` frame it derives the network input of ``channels``
-    (:func:`uni6d_tv.network_input`, on the frame's device, so PE and normals cost GPU time
-    when the model runs there), normalises every channel with ``channels.image_mean`` /
+    For each ``[8, H, W]`` frame (:class:`~uni6d_tv.tv_tensors.FrameLayout`) it derives the
+    network input of ``channels`` (:func:`uni6d_tv.network_input`, on the frame's device, so PE
+    and normals cost GPU time when the model runs there), normalises every channel with ``channels.image_mean`` /
     ``image_std``, and resizes as torchvision does (``min_size`` / ``max_size``, a random
     ``min_size`` per image in training when several are given). RGB is resized bilinear; every
     other channel (depth, UV, XY, PE, normals) nearest, so a pixel's values still describe one
@@ -127,13 +126,15 @@ class Uni6DTransform(GeneralizedRCNNTransform):
     def normalize(self, image: Tensor) -> Tensor:
         """Derive and normalise the network input of one frame.
 
+        The frame is trusted: :meth:`Uni6D.check_inputs <uni6d_tv.models.Uni6D.check_inputs>`
+        checked it at the model's entry.
+
         Args:
-            image (Tensor): ``[8, H, W]`` float frame.
+            image (Tensor): ``[8, H, W]`` float frame (:class:`~uni6d_tv.tv_tensors.FrameLayout`).
 
         Returns:
             Tensor: ``[channels.num_channels, H, W]``.
         """
-        check_frame(image, channels=self.channels)
         network = network_input(image, self.channels)
         scaled = slice(0, self._num_scaled)
         mean = torch.as_tensor(self.image_mean[scaled], dtype=network.dtype, device=network.device)

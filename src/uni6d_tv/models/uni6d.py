@@ -35,8 +35,8 @@ class Uni6D(MaskRCNN):
     and targets carry more.
 
     The input is a list of ``encode_rgbd`` frames (:class:`~uni6d_tv.RGBDFrame` or plain
-    tensors), each ``[8, H, W]`` with the channels of :class:`~uni6d_tv.tv_tensors.FrameLayout`; different images can have
-    different sizes, and ``K`` is never passed: it is inside the frame. The model derives its
+    tensors), each ``[8, H, W]`` with the channels of :class:`~uni6d_tv.tv_tensors.FrameLayout`;
+    different images can have different sizes, and ``K`` is never passed: it is inside the frame. The model derives its
     network channels from the frames (``channels``).
 
     During training, the targets (list of dict) contain torchvision's
