@@ -206,6 +206,7 @@ class Uni6D(MaskRCNN):
         resolution = kwargs["box_roi_pool"].output_size[0] if kwargs.get("box_roi_pool") else 7
         # torchvision's default heads at the requested widths (in its order, which sets their
         # initial weights); heads passed in are used as given
+        maskrcnn_num_classes = num_classes
         if num_classes is not None and kwargs.get("box_predictor") is None:
             widths, size = options.mask_head_layers, options.representation_size
             if kwargs.get("box_head") is None:
@@ -215,9 +216,11 @@ class Uni6D(MaskRCNN):
                 kwargs["mask_head"] = MaskRCNNHeads(out_channels, widths, 1)
             if kwargs.get("mask_predictor") is None:
                 kwargs["mask_predictor"] = MaskRCNNPredictor(widths[-1], 256, num_classes)
-            super().__init__(backbone, None, image_mean=channels.image_mean, image_std=channels.image_std, **kwargs)
-        else:
-            super().__init__(backbone, num_classes, image_mean=channels.image_mean, image_std=channels.image_std, **kwargs)
+            maskrcnn_num_classes = None  # MaskRCNN takes num_classes or a box predictor, not both
+        super().__init__(
+            backbone, maskrcnn_num_classes, image_mean=channels.image_mean, image_std=channels.image_std, **kwargs
+        )
+        if num_classes is None:
             num_classes = self.roi_heads.box_predictor.cls_score.out_features
         self.channels = channels
         # MaskRCNN built torchvision's transform and RoI heads; Uni6D extends both, as MaskRCNN
