@@ -3,8 +3,8 @@ same seed, build bit-identical weights and compute identical losses and detectio
 
 Each side runs in its own interpreter (``PYTHONPATH`` picks the sources), builds
 ``uni6d_resnet18_fpn`` for a few small configurations, takes one training forward (the losses)
-and one eval forward (every output, all pose sources included), and saves them; the test
-compares the two files. The old code is an untouched copy of main before the redesign.
+and one eval forward (every output, all pose sources included), resamples a dataset's model
+points, and saves it all; the test compares the two files. The old code is an untouched copy of main before the redesign.
 """
 
 import os
@@ -66,6 +66,15 @@ for name, extra in configs.items():
     with torch.no_grad():
         (detections,) = model([scene.frame])
     saved[name + "/eval"] = detections
+# the datasets' seeded resampling of model points, to fewer and to more points
+from uni6d_tv.datasets import DatasetClasses
+
+generator = torch.Generator().manual_seed(3)
+dataset_points = {1: torch.rand(40, 3, generator=generator), 2: torch.rand(7, 3, generator=generator)}
+classes = DatasetClasses(
+    eval_points={}, symmetric=(), diameters={}, names={}, obj_ids={1: 4, 2: 11}, points=dataset_points
+)
+saved["datasets/object_points"] = {"table": classes.object_points(16)}
 torch.save(saved, sys.argv[1])
 """
 
