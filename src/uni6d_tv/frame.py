@@ -2,9 +2,10 @@
 
 ``encode_rgbd`` turns one RGB image, a metric depth map and intrinsics into an
 :class:`~uni6d_tv.tv_tensors.RGBDFrame`: eight channels that are each a per-pixel *value*,
-independent of where the pixel sits (``FRAME_LAYOUT``). Spatial augmentations and the model's
-resizing move these values around but never change what they mean, so the pose labels stay
-valid. The model then derives its network input from the frame (``ChannelConfig``): RGB-D plus
+independent of where the pixel sits (``FRAME_LAYOUT``; its class
+:class:`~uni6d_tv.tv_tensors.FrameLayout` holds the one table of the channels, and both are
+exported here too). Spatial augmentations and the model's resizing move these values around
+but never change what they mean, so the pose labels stay valid. The model then derives its network input from the frame (``ChannelConfig``): RGB-D plus
 any of UV, XY, the sinusoidal PE of (u, v) and depth normals.
 
 Convention: metres; OpenCV camera frame; pixel ``(u, v) = (column, row)`` with integer pixel

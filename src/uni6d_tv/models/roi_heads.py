@@ -22,6 +22,7 @@ from torchvision.ops import roi_align
 from ..geometry import quaternion_to_rotation_matrix, rotation_6d_to_matrix, rotation_matrix_to_quaternion
 from ..pose import Correspondences, pasted_mask_values, roi_grid_pixels, sample_box_points, sample_roi_grid
 from .losses import loss_abc, loss_rt
+from .module_subclass import module_as_subclass
 from .options import check_abc_rois_per_image, check_pose_source
 from .pose_sources import (
     DEFAULT_POSE_SOURCE,
@@ -33,7 +34,6 @@ from .pose_sources import (
     pose_output_keys,
     required_sources,
 )
-from .module_subclass import module_as_subclass
 from .validation import check_object_points, check_targets
 
 __all__ = ["Uni6DRoIHeads"]
