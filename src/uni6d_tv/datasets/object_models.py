@@ -29,6 +29,7 @@ from torch import Tensor
 
 from ..geometry import ROTATION_TOLERANCE, rotation_error
 from ..models.object_points import resample_points
+from .classes import DatasetClasses
 from .files import int_keyed, read_json, require_file
 
 __all__ = [
@@ -301,8 +302,6 @@ class ObjectModelSet(Mapping[int, ObjectModel]):
             background and stays zero, so ``num_classes = max label + 1`` as torchvision
             counts classes.
         """
-        from .classes import DatasetClasses
-
         label_map = {i: i for i in self._models} if label_map is None else dict(label_map)
         return DatasetClasses.from_models(self, label_map).object_points(num_points)
 
