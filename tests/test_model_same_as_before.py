@@ -4,7 +4,8 @@ same seed, build bit-identical weights and compute identical losses and detectio
 Each side runs in its own interpreter (``PYTHONPATH`` picks the sources), builds
 ``uni6d_resnet18_fpn`` for a few small configurations, takes one training forward (the losses)
 and one eval forward (every output, all pose sources included), resamples a dataset's model
-points, and saves it all; the test compares the two files. The old code is an untouched copy of main before the redesign.
+points (and YCB-Video's, where the reference data is present), and saves it all; the test
+compares the two files. The old code is an untouched copy of main before the redesign.
 """
 
 import os
@@ -18,6 +19,7 @@ import torch
 TESTS = Path(__file__).resolve().parent
 SRC = TESTS.parent / "src"
 OLD_SRC = Path(os.environ.get("UNI6D_OLD_SRC", "/work/runs/code0/src"))
+YCBV_MODELS = TESTS.parents[1] / "shared" / "data" / "ycbv" / "models"  # used where present
 
 # one training and one eval forward per configuration; the seed fixes init, sampling and the scene
 SCRIPT = r"""
@@ -75,13 +77,18 @@ classes = DatasetClasses(
     eval_points={}, symmetric=(), diameters={}, names={}, obj_ids={1: 4, 2: 11}, points=dataset_points
 )
 saved["datasets/object_points"] = {"table": classes.object_points(16)}
+if len(sys.argv) > 3:  # YCB-Video's evaluation points, subsampled to the model points
+    from uni6d_tv.datasets import load_ycbv_models
+
+    models = load_ycbv_models(sys.argv[3], meshes=False, num_points=64)
+    saved["datasets/ycbv_points"] = {str(i): models[i].points for i in sorted(models)}
 torch.save(saved, sys.argv[1])
 """
 
 
 def _run(src: Path, out: Path) -> dict:
     subprocess.run(
-        [sys.executable, "-c", SCRIPT, str(out), str(TESTS)],
+        [sys.executable, "-c", SCRIPT, str(out), str(TESTS)] + ([str(YCBV_MODELS)] if YCBV_MODELS.is_dir() else []),
         check=True,
         env={**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1"},
         timeout=600,
@@ -99,6 +106,7 @@ def test_same_seed_gives_the_old_weights_losses_and_detections(tmp_path):
         for key, value in old[part].items():
             assert new[part][key].dtype == value.dtype, f"{part}[{key}]"
             assert torch.equal(new[part][key], value), f"{part}[{key}] differs"
+    assert ("datasets/ycbv_points" in old) == YCBV_MODELS.is_dir()
     # the comparison saw detections and pose candidates, not empty outputs
     assert old["default/eval"]["boxes"].shape[0] > 0
     assert any(key.startswith("rotations_") and key != "rotations_rt" for key in old["default/eval"])
