@@ -18,7 +18,8 @@ import torch
 
 TESTS = Path(__file__).resolve().parent
 SRC = TESTS.parent / "src"
-OLD_SRC = Path(os.environ.get("UNI6D_OLD_SRC", "/work/runs/code0/src"))
+# the old side: the `src` of a checkout of the revision to compare against, e.g. from `git archive`
+OLD_SRC = Path(os.environ.get("UNI6D_OLD_SRC", "/nonexistent"))
 YCBV_MODELS = TESTS.parents[1] / "shared" / "data" / "ycbv" / "models"  # used where present
 
 # one training and one eval forward per configuration; the seed fixes init, sampling and the scene
@@ -96,7 +97,7 @@ def _run(src: Path, out: Path) -> dict:
     return torch.load(out, weights_only=True)
 
 
-@pytest.mark.skipif(not (OLD_SRC / "uni6d_tv").is_dir(), reason=f"the old code is not at {OLD_SRC} (UNI6D_OLD_SRC)")
+@pytest.mark.skipif(not (OLD_SRC / "uni6d_tv").is_dir(), reason="set UNI6D_OLD_SRC to the src/ of the revision to compare against")
 def test_same_seed_gives_the_old_weights_losses_and_detections(tmp_path):
     old = _run(OLD_SRC, tmp_path / "old.pt")
     new = _run(SRC, tmp_path / "new.pt")
