@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 from torch import nn
 
 from uni6d_tv import encode_rgbd
-from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, load_model, save_checkpoint
+from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, load_model, save_checkpoint
+from uni6d_tv.engine.model_spec import ModelSpec
 from uni6d_tv.datasets import DatasetClasses
 from uni6d_tv.engine.evaluate import evaluate
 from uni6d_tv.overlay import (

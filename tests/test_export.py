@@ -294,7 +294,8 @@ def test_compiled_model_matches_eager(frames):
 def checkpoint(tmp_path_factory):
     """A small untrained checkpoint that keeps every detection."""
     from conftest import FEW_PROPOSALS
-    from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, ModelSpec, save_checkpoint
+    from uni6d_tv.engine.checkpoint import CHECKPOINT_FORMAT, save_checkpoint
+    from uni6d_tv.engine.model_spec import ModelSpec
 
     spec = ModelSpec(
         "uni6d_resnet18_fpn",

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from conftest import FEW_PROPOSALS, make_scene
-from uni6d_tv.engine.checkpoint import ModelSpec, check_model_kwargs, load_model
+from uni6d_tv.engine.checkpoint import load_model
+from uni6d_tv.engine.model_spec import ModelSpec, check_model_kwargs
 from uni6d_tv.frame import ChannelConfig, encode_rgbd
 from uni6d_tv.models import uni6d_resnet18_fpn
 from uni6d_tv.transforms import Uni6DPresetTrain

@@ -132,7 +132,7 @@ def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
 
 
 def _model_spec(args: argparse.Namespace, dataset):
-    from ..engine.checkpoint import model_spec_for
+    from ..engine.model_spec import model_spec_for
     from ..engine.data import spread_frames
     from ..frame import ChannelConfig
 
@@ -177,7 +177,8 @@ def run(args: argparse.Namespace) -> int:
     """Train (or resume) as the parsed arguments say."""
     import torch
 
-    from ..engine.checkpoint import ModelSpec, load_checkpoint
+    from ..engine.checkpoint import load_checkpoint
+    from ..engine.model_spec import ModelSpec
     from ..engine.config import TrainConfig
     from ..engine.evaluate import fit_evaluator
     from ..engine.train import CHECKPOINT_NAME, LOG_NAME, fit

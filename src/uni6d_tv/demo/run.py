@@ -32,7 +32,8 @@ import torch
 
 from ..datasets import BOPDataset
 from ..engine import TrainConfig, fit
-from ..engine.checkpoint import ModelSpec, check_writable_dir, model_spec_for
+from ..engine.checkpoint import check_writable_dir
+from ..engine.model_spec import ModelSpec, model_spec_for
 from ..frame import ChannelConfig
 from ..metrics.bop import BOP_TARGETS_NAME
 from ..synth.generate import generate_dataset

@@ -25,22 +25,14 @@ command modules (:mod:`uni6d_tv.cli`) import their parts without loading torch f
 
 from typing import TYPE_CHECKING
 
-from .. import _lazy
+from .._lazy import install
 
 if TYPE_CHECKING:
-    from .checkpoint import (
-        CHECKPOINT_FORMAT,
-        ModelSpec,
-        build_model,
-        check_writable_dir,
-        load_checkpoint,
-        load_model,
-        model_spec_for,
-        save_checkpoint,
-    )
+    from .checkpoint import CHECKPOINT_FORMAT, check_writable_dir, load_checkpoint, load_model, save_checkpoint
     from .config import TrainConfig
     from .data import GroupedBatchSampler, SeededDataset, collate_fn
     from .evaluate import EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
+    from .model_spec import ModelSpec, build_model, model_spec_for
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
     from .schedule import build_lr_scheduler, build_optimizer, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
@@ -78,4 +70,4 @@ __all__ = [
     "write_predictions",
 ]
 
-_lazy.install(__name__)
+install(__name__)

@@ -24,14 +24,12 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optio
 
 import torch
 import torch.distributed as dist
-from torch import Tensor, nn
+from torch import nn
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
 from .checkpoint import (
     CHECKPOINT_FORMAT,
-    to_storable,
-    ModelSpec,
     check_writable_dir,
     load_checkpoint,
     load_state,
@@ -42,10 +40,12 @@ from .checkpoint import (
 from .config import TrainConfig
 from .data import SeededDataset, aspect_ratio_groups, build_train_loader
 from .device import to_device
+from .distributed import DistributedContext, reduce_losses, resolve_device
+from .model_spec import ModelSpec, to_storable
 from .run_lock import run_lock
 from .schedule import build_lr_scheduler, build_optimizer, rt_weight_at
 
-__all__ = ["DistributedContext", "FitResult", "train_one_epoch", "fit", "CHECKPOINT_NAME", "LOG_NAME"]
+__all__ = ["FitResult", "train_one_epoch", "fit", "CHECKPOINT_NAME", "LOG_NAME"]
 
 CHECKPOINT_NAME = "last.pt"
 LOG_NAME = "log.jsonl"
@@ -54,73 +54,6 @@ LOG_NAME = "log.jsonl"
 Evaluator = Callable[[nn.Module, Dataset, torch.device], Mapping[str, float]]
 # (iteration done in this epoch, 1-based; reduced float losses, with "loss" their sum) -> stop?
 IterationHook = Callable[[int, Dict[str, float]], bool]
-
-
-# --- distributed -----------------------------------------------------------------------------
-
-
-@dataclass
-class DistributedContext:
-    """This process's place in a (possibly one-process) run."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    owns_group: bool = False
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @classmethod
-    def from_env(cls, device_type: str) -> "DistributedContext":
-        """Join the process group ``torchrun`` describes in ``RANK``/``WORLD_SIZE``/``LOCAL_RANK``."""
-        if dist.is_available() and dist.is_initialized():
-            return cls(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)), False)
-        world_size = int(os.environ.get("WORLD_SIZE", 1))
-        if world_size <= 1:
-            return cls()
-        for name in ("RANK", "MASTER_ADDR", "MASTER_PORT"):
-            if name not in os.environ:
-                raise RuntimeError(
-                    f"WORLD_SIZE={world_size} but {name} is not set: launch distributed runs with torchrun"
-                )
-        backend = "nccl" if device_type == "cuda" else "gloo"
-        dist.init_process_group(backend=backend, init_method="env://")
-        return cls(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)), True)
-
-    def close(self) -> None:
-        if self.owns_group and dist.is_initialized():
-            dist.destroy_process_group()
-
-
-def _resolve_device(config: TrainConfig) -> torch.device:
-    if config.device == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-        return torch.device("cpu")
-    device = torch.device(config.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"TrainConfig.device={config.device!r} but CUDA is not available; use 'cpu' or 'auto'")
-    if device.type == "cuda" and device.index is None:
-        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
-    return device
-
-
-def _reduce_losses(loss_dict: Mapping[str, Tensor], ctx: DistributedContext) -> Dict[str, float]:
-    """Loss values averaged over processes, as floats, plus their sum under ``"loss"``."""
-    names = sorted(loss_dict)
-    values = torch.stack([loss_dict[k].detach().float() for k in names])
-    if ctx.distributed:
-        dist.all_reduce(values)
-        values /= ctx.world_size
-    out = dict(zip(names, values.tolist()))
-    out["loss"] = float(sum(out.values()))
-    return out
 
 
 # --- one epoch -------------------------------------------------------------------------------
@@ -181,7 +114,7 @@ def train_one_epoch(
             with torch.autocast(device_type=device.type, enabled=use_amp):
                 loss_dict = model(images, targets)
                 loss = sum(loss_dict.values())
-            logged = _reduce_losses(loss_dict, ctx)
+            logged = reduce_losses(loss_dict, ctx)
             if not math.isfinite(logged["loss"]):
                 raise FloatingPointError(
                     f"training loss is {logged['loss']} at iteration {iteration} ({description}): "
@@ -347,7 +280,7 @@ def fit(
             raise ValueError("val_dataset with eval_every_epochs > 0 needs an evaluator(model, dataset, device)")
     ckpt = _resume_checkpoint(resume, out_dir, config, model_spec)
 
-    device = _resolve_device(config)
+    device = resolve_device(config)
     ctx = DistributedContext.from_env(device.type)
     try:
         with run_lock(out_dir) if ctx.is_main else contextlib.nullcontext():
