@@ -84,8 +84,8 @@ AUGMENTATION_TABLE = (("rgbd", "rgbd+aug"), ("rgbd+uv", "rgbd+uv+aug"))
 class Settings:
     """Everything that defines the experiment besides the run; results record it.
 
-    The defaults are chosen so that the nine runs take about two hours on two cores (see
-    BENCHMARKS.md for the measured times).
+    The defaults are chosen so that the nine runs fit an afternoon on two CPU cores; each
+    result records its own train and evaluation seconds.
     """
 
     obj_names: Tuple[str, ...] = (

@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,18 +15,17 @@ import torch
 from hypothesis import given, settings as hypothesis_settings, strategies as st
 
 from uni6d_tv.cli.demo import settings_from_args
-from uni6d_tv.demo import DemoSettings, MeanPoseBaseline, chordal_mean_rotation, run_demo
+from uni6d_tv.demo import DemoData, DemoSettings, MeanPoseBaseline, chordal_mean_rotation, demo_objects, run_demo
 from uni6d_tv.demo import cpu
-from uni6d_tv.demo.run import _BOP_RESULTS_NAME, _demo_objects
 from uni6d_tv.engine import load_model
 from uni6d_tv.geometry import project, quaternion_to_rotation_matrix
 
 
 # fewer images, epochs and points than --quick: the whole run in seconds
 TINY = {
-    "num_train": 6, "num_test": 3, "epochs": 1, "batch_size": 2, "lr_milestones": [], "rt_weights": [1],
-    "rt_weight_milestones": [0], "eval_points": 100, "num_model_points": 64, "num_overlays": 2, "workers": 1,
-    "abc_weight": 2.0,
+    "data": {"num_train": 6, "num_test": 3, "eval_points": 100, "num_overlays": 2, "workers": 1},
+    "train": {"epochs": 1, "batch_size": 2, "lr_milestones": [], "rt_weights": [1], "rt_weight_milestones": [0]},
+    "model": {"num_model_points": 64, "kwargs": {"loss_weights": {"abc": 2.0}}},
 }  # fmt: skip
 
 
@@ -145,31 +145,35 @@ def _args(**overrides):
 def test_settings_from_args():
     assert settings_from_args(_args()) == DemoSettings.full()
     assert settings_from_args(_args(quick=True)) == DemoSettings.quick()
-    assert DemoSettings.quick().workers == 1  # the demo's data is made in this process
-    tuned = settings_from_args(_args(quick=True, settings='{"num_train": 7}', workers=2))
-    assert (tuned.num_train, tuned.workers, tuned.epochs) == (7, 2, DemoSettings.quick().epochs)
+    assert DemoSettings.quick().data.workers == 1  # the demo's data is made in this process
+    tuned = settings_from_args(_args(quick=True, settings='{"data": {"num_train": 7}}', workers=2))
+    assert (tuned.data.num_train, tuned.data.workers) == (7, 2) and tuned.train == DemoSettings.quick().train
+    # the demo's schedule is in real epochs: epochs alone sets the schedule's scale too
+    shorter = settings_from_args(_args(quick=True, settings='{"train": {"epochs": 3}}'))
+    assert (shorter.train.epochs, shorter.train.schedule_epochs) == (3, 3)
     with pytest.raises(ValueError, match="workers must be an integer >= 1"):
-        DemoSettings(workers=0)
+        DemoData(workers=0)
     with pytest.raises(ValueError, match="unknown demo settings"):
-        settings_from_args(_args(settings='{"num_trains": 7}'))
+        settings_from_args(_args(settings='{"data": {"num_trains": 7}}'))
     with pytest.raises(ValueError, match="not valid JSON"):
         settings_from_args(_args(settings="{num_train: 7"))
     with pytest.raises(ValueError, match="positive integer"):
-        DemoSettings(epochs=0)
+        DemoSettings(train=replace(DemoSettings.full().train, epochs=0))
 
 
 def test_texture_setting_paints_the_objects():
     for texture in ("pattern", "gradient"):
-        objects, _ = _demo_objects(DemoSettings.full().objects[:2], None, texture)
+        objects, _ = demo_objects(DemoSettings.full().data.objects[:2], None, texture)
         assert {obj.appearance.kind for obj in objects} == {"procedural" if texture == "pattern" else "gradient"}
     with pytest.raises(ValueError, match="texture must be one of"):
-        _demo_objects(DemoSettings.full().objects[:1], None, "stripes")
+        demo_objects(DemoSettings.full().data.objects[:1], None, "stripes")
 
 
 def test_quick_is_smaller_than_full():
     quick, full = DemoSettings.quick(), DemoSettings.full()
-    assert quick.num_train * quick.epochs < full.num_train * full.epochs
-    assert quick.image_size == full.image_size and quick.objects == full.objects
+    assert quick.data.num_train * quick.train.epochs < full.data.num_train * full.train.epochs
+    assert quick.data.image_size == full.data.image_size and quick.data.objects == full.data.objects
+    assert quick.model == full.model
 
 
 def test_earlier_outputs_are_kept_without_overwrite(tmp_path):
@@ -231,13 +235,14 @@ def test_tiny_demo_end_to_end(tmp_path):
     assert header.startswith("name,class_id,symmetric,count,misses,add_s_auc")
     from uni6d_tv.metrics import bop_results_filename
 
-    assert bop_results_filename("uni6d-demo", "data", "train_synt") == _BOP_RESULTS_NAME
-    assert (out / _BOP_RESULTS_NAME).read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
+    bop_results = Path(summary["paths"]["bop_results"])
+    assert bop_results_filename("uni6d-demo", "data", "train_synt") == bop_results.name
+    assert bop_results.read_text().startswith("scene_id,im_id,obj_id,score,R,t,time")
     # `uni6d score` on the demo's outputs takes the held-out targets written beside the results
     # (not the training scene of the same split folder): it prints the demo's AR, with no warning
     scored = subprocess.run(
         [sys.executable, "-m", "uni6d_tv.cli", "score", "--data", str(out / "data"), "--split", "train_synt",
-         "--results", str(out / _BOP_RESULTS_NAME)],
+         "--results", str(bop_results)],
         capture_output=True, text=True, env=_subprocess_env(), timeout=300,
     )  # fmt: skip
     assert scored.returncode == 0, scored.stderr[-3000:]
@@ -245,10 +250,10 @@ def test_tiny_demo_end_to_end(tmp_path):
     assert scored.stdout.split("all (pooled)")[1].split()[4] == f"{100 * summary['bop']['bop_ar']:.2f}"
 
     overlays = sorted((out / "overlays").glob("*.png"))
-    assert len(overlays) == TINY["num_overlays"] == len(summary["overlays"])
+    assert len(overlays) == TINY["data"]["num_overlays"] == len(summary["overlays"])
     from PIL import Image
 
-    width, height = DemoSettings.full().image_size
+    width, height = DemoSettings.full().data.image_size
     with Image.open(overlays[0]) as picture:  # ground truth | model | baseline, drawn twice the size, titled
         assert picture.mode == "RGB" and picture.size[0] == 3 * 2 * width + 8
         assert 2 * height + 10 < picture.size[1] < 2 * height + 60
@@ -257,8 +262,8 @@ def test_tiny_demo_end_to_end(tmp_path):
 
     model, spec, checkpoint = load_model(out / "train" / "last.pt", arch_prefix="uni6d")
     assert spec.arch == "uni6d_resnet18_fpn"
-    assert model.loss_weights["abc"] == TINY["abc_weight"]
-    assert checkpoint["metadata"]["class_names"][1] == DemoSettings.full().objects[0]
+    assert model.loss_weights["abc"] == TINY["model"]["kwargs"]["loss_weights"]["abc"]
+    assert checkpoint["metadata"]["class_names"][1] == DemoSettings.full().data.objects[0]
 
 
 @pytest.mark.parametrize("busy, cores, expected", [(0.1, 2, 2), (0.9, 2, 1), (1.6, 2, 1), (3.0, 8, 5), (9.0, 4, 1)])

@@ -31,9 +31,10 @@ FACTOR_DEPTH = 10000
 
 # the tiny run's sizes: 64x48 keeps the frames' 4:3
 TINY = {
-    "image_size": [64, 48], "num_train": 6, "num_test": 2, "epochs": 1, "batch_size": 2, "lr_milestones": [],
-    "rt_weights": [1], "rt_weight_milestones": [0], "eval_points": 100, "num_model_points": 64, "num_overlays": 1,
-    "num_real": 3, "objects_per_image": [1, 2],
+    "data": {"image_size": [64, 48], "num_train": 6, "num_test": 2, "eval_points": 100, "num_overlays": 1,
+             "num_real": 3, "objects_per_image": [1, 2]},
+    "train": {"epochs": 1, "batch_size": 2, "lr_milestones": [], "rt_weights": [1], "rt_weight_milestones": [0]},
+    "model": {"num_model_points": 64},
 }  # fmt: skip
 
 
@@ -248,7 +249,7 @@ def test_missing_image_set_names_it(ycbv_root, tmp_path):
 
 def test_an_image_size_of_another_aspect_ratio_is_refused(ycbv_root, tmp_path):
     root, _ = ycbv_root
-    settings = DemoSettings.from_dict({**TINY, "image_size": [64, 64]})
+    settings = DemoSettings.from_dict({**TINY, "data": {**TINY["data"], "image_size": [64, 64]}})
     with pytest.raises(ValueError, match=r"64x64 does not have the real frames' aspect ratio \(96x72\).*e.g. 64x48"):
         run_demo(tmp_path / "demo", settings=settings, real_frames=root, progress=False)
     assert not (tmp_path / "demo").exists()
@@ -259,8 +260,9 @@ def test_real_frames_settings():
     assert settings_from_args(args) == DemoSettings.real()
     quick = settings_from_args(Namespace(quick=True, settings=None, workers=None, real_frames="root"))
     assert quick == DemoSettings.real_quick()
-    assert quick.num_train < DemoSettings.real().num_train and quick.num_real < DemoSettings.real().num_real
-    assert DemoSettings.real().image_size[0] * 3 == DemoSettings.real().image_size[1] * 4  # YCB-Video's 4:3
+    real = DemoSettings.real().data
+    assert quick.data.num_train < real.num_train and quick.data.num_real < real.num_real
+    assert real.image_size[0] * 3 == real.image_size[1] * 4  # YCB-Video's 4:3
 
 
 # --- a tiny run ----------------------------------------------------------------------------------

@@ -15,8 +15,8 @@ __all__ = ["add_parser", "settings_from_args", "run"]
 
 _EXAMPLES = """\
 examples:
-  uni6d demo                      # longer: about half an hour on 2 cores
-  uni6d demo --quick              # 3 to 4.5 minutes on 2 cores, a smaller run
+  uni6d demo                      # the full run (README.md gives its measured time)
+  uni6d demo --quick              # a smaller run of the same task, a few minutes on a CPU
   uni6d demo --out runs/demo --seed 1 --overwrite
   uni6d demo --real-frames ~/YCB_Video_Dataset --real-set keyframe   # your objects, scored on real frames
 
@@ -32,8 +32,7 @@ renders realistic scenes of the objects its frames show, with their own textures
 frames' camera and the depth sensor fitted to real frames, trains on them and scores the
 model on --real-set's real frames (60 at most, evenly spread), written at
 the demo's image size into <out>/data/test_real, beside held-out synthetic images: the
-sim-to-real gap. Sized for a target of 30 minutes on 2 idle cores (256x192, 240 images, 16
-epochs, 60 real frames; not yet measured at that size); --quick is a smaller run.
+sim-to-real gap (256x192, 240 images, 16 epochs, 60 real frames); --quick is a smaller run.
 """
 
 
@@ -46,7 +45,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="The whole job on a fresh machine: synthetic YCB data, training, evaluation, tables, pictures.",
         examples=_EXAMPLES,
     )
-    parser.add_argument("--quick", action="store_true", help="a smaller run, 3 to 4.5 minutes on 2 cores "
+    parser.add_argument("--quick", action="store_true", help="a smaller run of the same task "
                         "(with --real-frames: 64 training images, 6 epochs, 20 real frames)")
     parser.add_argument("--out", metavar="DIR", default="uni6d_demo", help="output folder (default ./uni6d_demo)")
     parser.add_argument("--seed", type=int, default=0, help="same seed, same results (default 0)")
@@ -63,7 +62,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "val where it has one, else its only one)")
     add_pose_source_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="hide stage messages and progress bars")
-    # any DemoSettings field as JSON, for experiments and tests (not a user-facing option)
+    # DemoSettings.from_dict's parts as JSON, for experiments and tests (not a user-facing option)
     parser.add_argument("--settings", metavar="JSON", default=None, help=argparse.SUPPRESS)
     parser.set_defaults(func=run)
     return parser
@@ -82,10 +81,10 @@ def settings_from_args(args: argparse.Namespace) -> DemoSettings:
     else:
         settings = DemoSettings.quick() if args.quick else DemoSettings.full()
     if args.settings is not None:
-        overrides = json_object(args.settings, "--settings", expected="a JSON object of DemoSettings fields")
+        overrides = json_object(args.settings, "--settings", expected="a JSON object of DemoSettings parts")
         settings = DemoSettings.from_dict(overrides, base=settings)
     if args.workers is not None:
-        settings = replace(settings, workers=args.workers)
+        settings = replace(settings, data=replace(settings.data, workers=args.workers))
     return settings
 
 

@@ -32,8 +32,8 @@ def idle_cores(seconds: float = 0.5) -> int:
     """The cores that other processes leave idle now, at least 1.
 
     Torch's threads wait for each other at every parallel region, so on cores that other
-    processes keep busy more threads are slower, not faster (BENCHMARKS.md measured a
-    training step at 0.8 s with 1 thread and 11 s with 2 on 2 cores beside another job).
+    processes keep busy more threads are slower, not faster: a training step beside another
+    job took many times longer with two threads on two cores than with one.
     """
     cores = os.cpu_count() or 1
     return max(1, min(cores, torch.get_num_threads(), cores - round(_busy_cores(seconds))))

@@ -19,9 +19,8 @@ from .settings import DemoSettings
 
 __all__ = ["DemoScores", "score_demo"]
 
-# batches of test images the pose sources are timed on: each source runs on them 4 times; with
-# two, timing took 14 s of the quick demo's 21 s evaluation (profiled), with one the
-# evaluation took 9 s
+# batches of test images the pose sources are timed on: each source runs on them 4 times, and
+# with more batches the timing, not the scoring, became most of the quick demo's evaluation
 _TIMING_BATCHES = 1
 
 
@@ -64,7 +63,7 @@ def score_demo(
     same detections, as in ``uni6d eval``; the time each source adds is measured on the first
     test batches.
 
-    The metrics use ``settings.eval_points`` mesh vertices per object, drawn with ``seed``,
+    The metrics use ``settings.data.eval_points`` mesh vertices per object, drawn with ``seed``,
     which keeps exact ADD-S cheap on the CPU.
 
     Args:
@@ -72,14 +71,14 @@ def score_demo(
         test_data (InMemoryDataset): the held-out samples.
         classes (DatasetClasses): the test set's classes.
         baseline (MeanPoseBaseline): fitted on the training targets.
-        settings (DemoSettings): the demo's sizes.
+        settings (DemoSettings): the demo's recipe.
         test_set (BOPDataset): the dataset ``test_data`` holds (its image keys and models).
         device (str): where the model runs.
         seed (int): seeds the choice of evaluation points.
     """
     generator = torch.Generator().manual_seed(seed)
     eval_points = {
-        label: points[torch.randperm(points.shape[0], generator=generator)[: settings.eval_points]]
+        label: points[torch.randperm(points.shape[0], generator=generator)[: settings.data.eval_points]]
         for label, points in classes.eval_points.items()
     }
     classes = replace(classes, eval_points=eval_points)
@@ -89,12 +88,12 @@ def score_demo(
     def score_baseline(batch: PredictedBatch) -> None:
         outputs = [baseline(out, intrinsics_from_frame(frame)) for out, frame in zip(batch.outputs, batch.frames)]
         baseline_poses.update(outputs, batch.targets)
-        kept_outputs.extend(batch.outputs[: max(0, settings.num_overlays - len(kept_outputs))])
+        kept_outputs.extend(batch.outputs[: max(0, settings.data.num_overlays - len(kept_outputs))])
 
     result = evaluate(
-        model, test_data, device=device, classes=classes, batch_size=settings.batch_size,
+        model, test_data, device=device, classes=classes, batch_size=settings.train.batch_size,
         image_keys=test_set.image_keys, compare_pose_sources=True,
-        timing_images=_TIMING_BATCHES * settings.batch_size, on_batch=score_baseline,
+        timing_images=_TIMING_BATCHES * settings.train.batch_size, on_batch=score_baseline,
     )  # fmt: skip
     # the BOP 2019 average recall of the model on the same held-out images
     bop_images = load_bop_images(test_set)

@@ -68,7 +68,7 @@ def write_overlays(
     in one colour per class in every panel.
 
     Images under 320 pixels high are drawn twice their size. ``pose_source`` names where the
-    model's poses came from in its panel's title (``"Uni6D (abc+icp)"``); the files are
+    model's poses came from in its panel's title (``"Uni6D (<pose source>)"``); the files are
     ``<name>_<index>.png``.
     """
     folder.mkdir(parents=True, exist_ok=True)

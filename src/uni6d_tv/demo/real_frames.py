@@ -43,7 +43,7 @@ __all__ = ["REAL_SPLIT", "RealFrames", "check_aspect", "open_real_frames", "writ
 REAL_SPLIT = "test_real"
 
 # the demo's images are a few hundred pixels wide and an object covers at most about half of
-# one: textures at 512 texels a side still oversample it, and decode 4x faster than at 1024
+# one: textures at 512 texels a side still oversample it, and decode faster than larger ones
 _TEXTURE_SIZE = 512
 
 _YCBV_FILES = ("-color.png", "-depth.png", "-label.png", "-meta.mat")

@@ -15,7 +15,7 @@ from .evaluation import DemoScores
 from .settings import DemoSettings
 
 if TYPE_CHECKING:
-    from .run import DemoResult
+    from .result import DemoResult
 
 __all__ = ["scores_summary", "write_reports"]
 
@@ -157,18 +157,16 @@ def write_reports(
     paths = result.paths
     model_report, baseline_report = scores.model.report, scores.baseline
     coco = result.coco
-    width, height = settings.image_size
+    width, height = settings.data.image_size
     instances = model_report.pooled.count
     last_epoch = fit_result.history[-1] if fit_result.history else {}
-    title = (
-        f"uni6d demo: Uni6D (ResNet-18 with a {settings.fpn_channels}-channel FPN, trained from scratch) "
-        "vs a mean-pose baseline"
-    )
+    fpn = settings.model.kwargs["fpn_channels"]
+    title = f"uni6d demo: Uni6D (ResNet-18 with a {fpn}-channel FPN, trained from scratch) vs a mean-pose baseline"
     context = [
-        f"data:     {settings.num_train} training and {num_test} held-out synthetic RGB-D images at {width}x{height} "
+        f"data:     {settings.data.num_train} training and {num_test} held-out synthetic RGB-D images at {width}x{height} "
         f"of {len(scores.eval_points)} objects ({source}); seed {seed}",
-        f"training: {fit_result.epochs_done} epochs, {fit_result.global_step} steps ({settings.optimizer}, peak lr "
-        f"{settings.lr:g}), "
+        f"training: {fit_result.epochs_done} epochs, {fit_result.global_step} steps ({settings.train.optimizer}, peak lr "
+        f"{settings.train.lr:g}), "
         f"final epoch loss {last_epoch.get('loss', math.nan):.3f}",
         "baseline: each class's mean training pose (chordal mean rotation, mean depth) on the ray "
         "through the centre of the model's own detected box",

@@ -34,11 +34,16 @@ if TYPE_CHECKING:
     from .evaluate import EvaluationResult, PredictedBatch, evaluate, fit_evaluator, predictions
     from .model_spec import ModelSpec, build_model, model_spec_for
     from .predict import detection_records, parse_intrinsics, predict, read_rgbd, write_predictions
+    from .recipe import ModelArgs, Recipe, RecipeRun, train_recipe
     from .schedule import build_lr_scheduler, build_optimizer, rt_weight_at
     from .train import CHECKPOINT_NAME, LOG_NAME, FitResult, fit, train_one_epoch
 
 __all__ = [
     "TrainConfig",
+    "Recipe",
+    "ModelArgs",
+    "RecipeRun",
+    "train_recipe",
     "fit",
     "train_one_epoch",
     "FitResult",
