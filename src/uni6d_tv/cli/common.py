@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional
 
@@ -17,6 +19,7 @@ __all__ = [
     "positive_int",
     "finite_float",
     "json_object",
+    "docstring_args",
     "add_dataset_arguments",
     "open_dataset",
     "output_folder",
@@ -85,6 +88,38 @@ def json_object(text: str, option: str, *, expected: str = "a JSON object") -> D
     if not isinstance(value, dict):
         raise ValueError(f"{option} must be {expected}, got {text!r}")
     return value
+
+
+def docstring_args(obj: Any) -> Dict[str, str]:
+    """The ``Args:`` section of ``obj``'s docstring as ``{name: description}``, in plain text.
+
+    An entry is a line ``name (type): text`` with its more indented continuation lines; RST
+    markup (````code````, ``:class:`X```) is reduced to its text, so that a class's docstring
+    can be the help of the options made from its fields.
+    """
+    doc = inspect.getdoc(obj) or ""
+    lines = doc.split("\n")
+    try:
+        start = lines.index("Args:") + 1
+    except ValueError:
+        return {}
+    entries: Dict[str, str] = {}
+    name = None
+    for line in lines[start:]:
+        if line and not line.startswith(" "):  # the next section
+            break
+        entry = re.match(r"^    (\w+) \([^)]*\):\s*(.*)$", line)
+        if entry:
+            name = entry.group(1)
+            entries[name] = entry.group(2)
+        elif name is not None and line.strip():
+            entries[name] += " " + line.strip()
+    return {key: _plain_text(text) for key, text in entries.items()}
+
+
+def _plain_text(text: str) -> str:
+    text = re.sub(r":\w+:`~?([^`]+)`", lambda m: m.group(1).rsplit(".", 1)[-1], text)
+    return text.replace("``", "")
 
 
 def pose_source(text: str) -> str:

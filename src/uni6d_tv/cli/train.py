@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import typing
 from dataclasses import fields
 from typing import Any, Dict
 
-from .common import add_command_parser, add_dataset_arguments, json_object, open_dataset, output_folder
+from .common import add_command_parser, add_dataset_arguments, docstring_args, json_object, open_dataset, output_folder
 
 __all__ = ["add_parser", "run", "resume_hint"]
 
@@ -24,17 +25,15 @@ The checkpoint holds the architecture and its settings: `uni6d eval` and `uni6d 
 rebuild the model from it alone.
 """
 
-# CLI option -> TrainConfig field, for the options given as plain values
 # training frames whose depth statistics normalise the network input
 _STATISTICS_FRAMES = 16
-_CONFIG_OPTIONS = {
-    "epochs": int, "batch_size": int, "workers": int, "optimizer": str, "lr": float, "momentum": float,
-    "weight_decay": float, "warmup_epochs": float, "warmup_factor": float, "lr_gamma": float,
-    "schedule_epochs": int, "aspect_ratio_group_factor": int, "grad_clip_norm": float, "seed": int,
-    "device": str, "checkpoint_every_iters": int, "eval_every_epochs": int, "log_every_iters": int,
-    "max_iters": int,
-}  # fmt: skip
-_CONFIG_LIST_OPTIONS = ("lr_milestones", "rt_weights", "rt_weight_milestones")
+# TrainConfig fields whose option has a shorter name than the field (and its metavar)
+_SHORT_OPTIONS = {
+    "checkpoint_every_iters": ("--checkpoint-every", "N"),
+    "eval_every_epochs": ("--eval-every", "K"),
+    "log_every_iters": ("--log-every", "N"),
+}
+_METAVARS = {int: "N", float: "X"}
 _MODEL_OPTIONS = (
     "arch", "channels", "pe_dim", "num_points", "weights_backbone", "trainable_backbone_layers",
     "min_size", "max_size", "model_kwargs", "symmetric_obj_ids",
@@ -43,9 +42,6 @@ _MODEL_OPTIONS = (
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``train`` command to ``uni6d``'s sub-parsers."""
-    from ..engine.config import OPTIMIZERS, TrainConfig
-
-    defaults = TrainConfig()
     parser = add_command_parser(
         subparsers,
         "train",
@@ -81,69 +77,62 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     recipe = parser.add_argument_group(
         "training recipe (defaults: the paper's; schedule epochs are on a --schedule-epochs scale)"
     )
-    recipe.add_argument("--epochs", type=int, help=f"default {defaults.epochs}")
-    recipe.add_argument("--batch-size", type=int, help=f"images per batch and process (default {defaults.batch_size})")
-    recipe.add_argument("--optimizer", choices=OPTIMIZERS, help=f"default {defaults.optimizer} (the paper's)")
-    recipe.add_argument("--lr", type=float, help=f"default {defaults.lr}")
-    recipe.add_argument("--momentum", type=float, help=f"default {defaults.momentum}")
-    recipe.add_argument("--weight-decay", type=float, help=f"default {defaults.weight_decay}")
-    recipe.add_argument("--warmup-epochs", type=float,
-                        help=f"linear warm-up length (default {defaults.warmup_epochs:g})")
-    recipe.add_argument("--warmup-factor", type=float, help=f"default {defaults.warmup_factor:g}")
-    recipe.add_argument("--lr-milestones", type=float, nargs="*", help="default 15 25 35")
-    recipe.add_argument("--lr-gamma", type=float, help=f"default {defaults.lr_gamma:g}")
-    recipe.add_argument("--rt-weights", type=float, nargs="+", help="λ0 values (default 1 5 10 20)")
-    recipe.add_argument("--rt-weight-milestones", type=float, nargs="+", help="epochs they start (default 0 15 25 35)")
-    recipe.add_argument("--schedule-epochs", type=int,
-                        help=f"the scale schedule epochs are given on (default {defaults.schedule_epochs})")
-    recipe.add_argument("--aspect-ratio-group-factor", type=int, help="-1 (default) disables aspect-ratio grouping")
-    recipe.add_argument("--grad-clip-norm", type=float, help="clip the gradient norm (default off)")
-    recipe.add_argument("--seed", type=int, help=f"default {defaults.seed}")
-    recipe.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA")
-
     run_control = parser.add_argument_group("run control (may change on --resume)")
-    run_control.add_argument("--workers", type=int, help=f"data loader processes (default {defaults.workers})")
-    run_control.add_argument("--device", help="auto (default), cpu, cuda or cuda:N")
-    run_control.add_argument("--checkpoint-every", type=int, metavar="N", dest="checkpoint_every_iters",
-                             help="also checkpoint every N iterations")
-    run_control.add_argument("--eval-every", type=int, metavar="K", dest="eval_every_epochs",
-                             help="evaluate --val-split every K epochs")
-    run_control.add_argument("--log-every", type=int, metavar="N", dest="log_every_iters",
-                             help="log every N iterations (default 1)")
-    run_control.add_argument("--max-iters", type=int, metavar="N", help="stop (resumably) after N iterations in total")
-    run_control.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    _add_config_options(recipe, run_control)
     parser.set_defaults(func=run, resume_hint=resume_hint)
     return parser
 
 
-def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
+def _add_config_options(recipe: argparse._ArgumentGroup, run_control: argparse._ArgumentGroup) -> None:
+    """One option per :class:`~uni6d_tv.engine.TrainConfig` field, its help and default read
+    from the class: ``--name`` (``--no-name`` for a field that defaults to true), the run
+    controls (:attr:`~uni6d_tv.engine.TrainConfig.RUN_CONTROL_FIELDS`) in their own group."""
     from ..engine.config import TrainConfig
 
-    values = dict(base)
-    for name in (*_CONFIG_OPTIONS, *_CONFIG_LIST_OPTIONS):
-        if hasattr(args, name):
-            values[name] = getattr(args, name)
-    if getattr(args, "no_amp", False):
-        values["amp"] = False
-    if getattr(args, "no_progress", False):
-        values["progress"] = False
-    known = {f.name for f in fields(TrainConfig)}
-    return TrainConfig.from_dict({k: v for k, v in values.items() if k in known})
+    helps = docstring_args(TrainConfig)
+    defaults = TrainConfig()
+    hints = typing.get_type_hints(TrainConfig)
+    for config_field in fields(TrainConfig):
+        name = config_field.name
+        group = run_control if name in TrainConfig.RUN_CONTROL_FIELDS else recipe
+        default = getattr(defaults, name)
+        text = helps[name].rstrip(".").replace("%", "%%")
+        option, metavar = _SHORT_OPTIONS.get(name, ("--" + name.replace("_", "-"), None))
+        kind = hints[name]
+        if kind is bool:
+            if default:
+                group.add_argument("--no-" + option[2:], dest=name, action="store_false", help=f"turn off ({text})")
+            else:
+                group.add_argument(option, dest=name, action="store_true", help=text)
+            continue
+        arguments: Dict[str, Any] = {"dest": name}
+        if typing.get_origin(kind) is tuple:  # Tuple[float, ...]
+            arguments.update(type=typing.get_args(kind)[0], nargs="*")
+            shown = " ".join(f"{value:g}" for value in default)
+        else:  # a type or Optional[type]
+            arguments["type"] = next(t for t in typing.get_args(kind) or (kind,) if t is not type(None))
+            shown = "off" if default is None else f"{default:g}" if isinstance(default, float) else default
+        arguments["metavar"] = metavar or _METAVARS.get(arguments["type"], name.upper())
+        if "choices" in config_field.metadata:
+            arguments["choices"] = config_field.metadata["choices"]
+        group.add_argument(option, help=f"{text} (default {shown})", **arguments)
 
 
-def _model_spec(args: argparse.Namespace, dataset):
-    from ..engine.model_spec import model_spec_for
-    from ..engine.data import spread_frames
-    from ..frame import ChannelConfig
+def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
+    """``base`` with the :class:`~uni6d_tv.engine.TrainConfig` fields the options set."""
+    from ..engine.config import TrainConfig
+
+    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
+    return TrainConfig.from_dict({**base, **given})
+
+
+def _model_args(args: argparse.Namespace, dataset):
+    """The model part of the recipe the options ask for, and the builder arguments the
+    dataset decides (``min_size`` / ``max_size`` from its images, the symmetric classes)."""
+    from ..engine.recipe import ModelArgs
 
     height, width = dataset.get_height_and_width(0)
-    channel_kwargs = {"reference_size": (width, height)}
-    if hasattr(args, "pe_dim"):
-        channel_kwargs["pe_dim"] = args.pe_dim
-    # the input normalisation, and the RT head's translation scale, from the data's own depths
-    frames = spread_frames(dataset, _STATISTICS_FRAMES)
-    channels = ChannelConfig.from_frames(frames, getattr(args, "channels", "all"), **channel_kwargs)
-    symmetric = None
+    data_kwargs: Dict[str, Any] = {}
     if hasattr(args, "symmetric_obj_ids"):
         label_map = dataset.classes.label_map
         unknown = sorted(set(args.symmetric_obj_ids) - set(label_map))
@@ -151,7 +140,7 @@ def _model_spec(args: argparse.Namespace, dataset):
             raise ValueError(
                 f"--symmetric-obj-ids {unknown} are not objects of the dataset (it has {sorted(label_map)})"
             )
-        symmetric = [label_map[i] for i in args.symmetric_obj_ids]
+        data_kwargs["symmetric_classes"] = [label_map[i] for i in args.symmetric_obj_ids]
     weights_backbone = getattr(args, "weights_backbone", "cached")
     kwargs: Dict[str, Any] = {
         "weights_backbone": None if str(weights_backbone).lower() == "none" else weights_backbone,
@@ -167,21 +156,32 @@ def _model_spec(args: argparse.Namespace, dataset):
         if clashes:
             raise ValueError(f"--model-kwargs sets {clashes}, which have their own options")
         kwargs.update(extra)
-    return model_spec_for(
-        dataset, getattr(args, "arch", "uni6d_resnet50_fpn"), channels=channels,
-        num_model_points=getattr(args, "num_points", 500), symmetric_classes=symmetric, **kwargs,
-    )  # fmt: skip
+    model = ModelArgs(getattr(args, "arch", "uni6d_resnet50_fpn"), getattr(args, "num_points", 500), kwargs)
+    return model, data_kwargs
+
+
+def _channels(args: argparse.Namespace, dataset):
+    """The network input ``--channels`` names, normalised with the data's own depths (which
+    also set the RT head's translation scale)."""
+    from ..engine.data import spread_frames
+    from ..frame import ChannelConfig
+
+    height, width = dataset.get_height_and_width(0)
+    channel_kwargs = {"reference_size": (width, height)}
+    if hasattr(args, "pe_dim"):
+        channel_kwargs["pe_dim"] = args.pe_dim
+    frames = spread_frames(dataset, _STATISTICS_FRAMES)
+    return ChannelConfig.from_frames(frames, getattr(args, "channels", "all"), **channel_kwargs)
 
 
 def run(args: argparse.Namespace) -> int:
     """Train (or resume) as the parsed arguments say."""
-    import torch
-
     from ..engine.checkpoint import load_checkpoint
-    from ..engine.model_spec import ModelSpec
     from ..engine.config import TrainConfig
     from ..engine.evaluate import fit_evaluator
-    from ..engine.train import CHECKPOINT_NAME, LOG_NAME, fit
+    from ..engine.model_spec import ModelSpec
+    from ..engine.recipe import Recipe, train_recipe
+    from ..engine.train import CHECKPOINT_NAME, LOG_NAME
 
     out = output_folder(args.out, what="training output folder (--out)")
     checkpoint_path = out / CHECKPOINT_NAME
@@ -223,31 +223,30 @@ def run(args: argparse.Namespace) -> int:
         if config.eval_every_epochs == 0:
             config = TrainConfig.from_dict({**config.to_dict(), "eval_every_epochs": 1})
 
+    model_args, data_kwargs = _model_args(args, dataset)
+    recipe = Recipe(model_args, config)
     if saved is not None:
         spec = ModelSpec.from_dict(saved["model_spec"])
         if any(hasattr(args, name) for name in _MODEL_OPTIONS):
-            diff = spec.differences(_model_spec(args, dataset))
+            asked = recipe.model_spec(dataset, channels=_channels(args, dataset), **data_kwargs)
+            diff = spec.differences(asked)
             if diff:
                 raise ValueError(f"{checkpoint_path} holds another model than the options ask for: " + "; ".join(diff))
     else:
-        spec = _model_spec(args, dataset)
-    torch.manual_seed(config.seed)
-    model = spec.build()
-
-    result = fit(
-        model,
+        spec = recipe.model_spec(dataset, channels=_channels(args, dataset), **data_kwargs)
+    result = train_recipe(
+        recipe,
         dataset,
-        config,
         out_dir=out,
+        spec=spec,
         val_dataset=val_dataset,
         evaluator=fit_evaluator(batch_size=config.batch_size) if val_dataset is not None else None,
-        model_spec=spec,
         metadata={
             **dataset.classes.checkpoint_metadata(),
             "dataset": {"root": str(args.data), "split": args.split, "format": args.dataset_format},
         },
         resume=saved is not None,
-    )
+    ).fit
     if int(os.environ.get("RANK", 0)) != 0:  # under torchrun, rank 0 reports
         return 0
     state = "stopped early (resume with --resume)" if result.stopped_early else "finished"

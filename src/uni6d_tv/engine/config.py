@@ -6,7 +6,7 @@ import json
 import math
 import numbers
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Union
 
@@ -82,7 +82,7 @@ class TrainConfig:
     epochs: int = 40
     batch_size: int = 2
     workers: int = 0
-    optimizer: str = "sgd"
+    optimizer: str = field(default="sgd", metadata={"choices": OPTIMIZERS})
     lr: float = 0.0075
     momentum: float = 0.9
     weight_decay: float = 1e-4

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from .config import TrainConfig
 
-__all__ = ["DistributedContext", "resolve_device", "reduce_losses"]
+__all__ = ["DistributedContext", "training_device", "reduce_losses"]
 
 
 @dataclass
@@ -58,7 +58,7 @@ class DistributedContext:
             dist.destroy_process_group()
 
 
-def resolve_device(config: TrainConfig) -> torch.device:
+def training_device(config: TrainConfig) -> torch.device:
     if config.device == "auto":
         if torch.cuda.is_available():
             return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))

@@ -40,7 +40,7 @@ from .checkpoint import (
 from .config import TrainConfig
 from .data import SeededDataset, aspect_ratio_groups, build_train_loader
 from .device import to_device
-from .distributed import DistributedContext, reduce_losses, resolve_device
+from .distributed import DistributedContext, reduce_losses, training_device
 from .model_spec import ModelSpec, to_storable
 from .run_lock import run_lock
 from .schedule import build_lr_scheduler, build_optimizer, rt_weight_at
@@ -280,7 +280,7 @@ def fit(
             raise ValueError("val_dataset with eval_every_epochs > 0 needs an evaluator(model, dataset, device)")
     ckpt = _resume_checkpoint(resume, out_dir, config, model_spec)
 
-    device = resolve_device(config)
+    device = training_device(config)
     ctx = DistributedContext.from_env(device.type)
     try:
         with run_lock(out_dir) if ctx.is_main else contextlib.nullcontext():
