@@ -11,7 +11,7 @@ object's features without saying where in the image they came from, and (2) spat
 augmentation hurts without UV (a moved pixel no longer tells where it was) and not with it.
 
 Every run trains the same light model (ResNet-18-FPN with narrow heads, see
-``build_model``) from the same seed for the same number of steps on the same scenes (the
+``recipe``) from the same seed for the same number of steps on the same scenes (the
 thread count, ``--threads``, is recorded with each result), then is scored on held-out scenes
 with ADD-S AUC, ADD(S) AUC, the mean translation error and its per-axis break-down next to
 that of always predicting the mean training translation. Each run's result is cached as ``benchmarks/results/ablation/<run>.json``
@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REPO_ROOT, SHARED_YCBV_MODELS, cpu_model, load_average  # noqa: E402
 from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_SYMMETRIC_IDS  # noqa: E402
-from uni6d_tv.engine import TrainConfig, fit, model_spec_for  # noqa: E402
+from uni6d_tv.engine import ModelArgs, Recipe, TrainConfig, train_recipe  # noqa: E402
 from uni6d_tv.engine.evaluate import evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
 from uni6d_tv.transforms import Uni6DPresetTrain  # noqa: E402
@@ -194,37 +194,56 @@ def load_data(work_dir: Path, settings: Settings, models_dir: Path):
 # --- model ---------------------------------------------------------------------------------
 
 
-def build_model(run: Run, settings: Settings, train: BOPDataset, train_frames, symmetric) -> torch.nn.Module:
-    """The light Uni6D: ResNet-18-FPN, ``head_width``-wide heads, few proposals and RoIs.
+def recipe(run: Run, settings: Settings, epochs: int) -> Recipe:
+    """The light Uni6D (ResNet-18-FPN, ``head_width``-wide heads, few proposals and RoIs) and
+    its training run of ``settings.steps`` steps over ``epochs`` epochs.
 
     The box, RT, mask and abc heads are torchvision's and Uni6D's own layers, only narrower
     (``head_width`` features instead of 1024 / 256) and with two convolutions instead of
-    four, so that a run fits a CPU budget. The channels are normalised with the training
-    frames' statistics. Every detection is kept at evaluation (score threshold 0), so that
-    the pose metrics compare poses rather than detection thresholds.
+    four, so that a run fits a CPU budget. Every detection is kept at evaluation (score
+    threshold 0), so that the pose metrics compare poses rather than detection thresholds.
     """
     width = settings.head_width
     height = settings.size[1]
     min_size = settings.augmented_min_sizes if run.spatial_augmentation else (height,)
-    return model_spec_for(
-        train,
+    model = ModelArgs(
         "uni6d_resnet18_fpn",
-        channels=ChannelConfig.from_frames(train_frames, run.channels),
-        symmetric_classes=symmetric,
-        weights_backbone=None,
-        loss_weights={"abc": run.abc_weight},
-        min_size=min_size,
-        max_size=math.ceil(max(min_size) * settings.size[0] / height),
-        representation_size=width,
-        mask_head_layers=(width, width),
-        rpn_pre_nms_top_n_train=600,
-        rpn_post_nms_top_n_train=300,
-        rpn_pre_nms_top_n_test=300,
-        rpn_post_nms_top_n_test=100,
-        box_batch_size_per_image=64,
-        box_score_thresh=0.0,
-        box_detections_per_img=20,
-    ).build()
+        kwargs={
+            "weights_backbone": None,
+            "loss_weights": {"abc": run.abc_weight},
+            "min_size": min_size,
+            "max_size": math.ceil(max(min_size) * settings.size[0] / height),
+            "representation_size": width,
+            "mask_head_layers": (width, width),
+            "rpn_pre_nms_top_n_train": 600,
+            "rpn_post_nms_top_n_train": 300,
+            "rpn_pre_nms_top_n_test": 300,
+            "rpn_post_nms_top_n_test": 100,
+            "box_batch_size_per_image": 64,
+            "box_score_thresh": 0.0,
+            "box_detections_per_img": 20,
+        },
+    )
+    config = TrainConfig(
+        epochs=epochs,
+        schedule_epochs=epochs,
+        batch_size=settings.batch_size,
+        lr=settings.lr,
+        warmup_epochs=min(1.0, epochs / 10),
+        lr_milestones=(round(0.75 * epochs), round(0.9 * epochs)),
+        # λ0 rises only as the learning rate drops, as in the paper's recipe
+        rt_weights=(1.0, 5.0, 10.0),
+        rt_weight_milestones=(0, round(0.75 * epochs), round(0.9 * epochs)),
+        grad_clip_norm=settings.grad_clip_norm,
+        seed=settings.seed,
+        device="cpu",
+        amp=False,
+        max_iters=settings.steps,
+        checkpoint_every_iters=50,
+        log_every_iters=10,
+        progress=False,
+    )
+    return Recipe(model, config)
 
 
 def train_transforms(run: Run):
@@ -279,32 +298,13 @@ def execute(
 ) -> Dict[str, Any]:
     """Train (resuming if interrupted) and evaluate one run; write and return its result."""
     torch.set_num_threads(threads)
-    torch.manual_seed(settings.seed)
     symmetric = _symmetric_labels(settings)
     train_set = InMemory(train, train_transforms(run))
-    train_frames = (frame for frame, _ in train_set.samples)
-    model = build_model(run, settings, train, train_frames, symmetric)
     iters_per_epoch = math.ceil(len(train_set) / settings.batch_size)
-    epochs = math.ceil(settings.steps / iters_per_epoch)
-    config = TrainConfig(
-        epochs=epochs,
-        schedule_epochs=epochs,
-        batch_size=settings.batch_size,
-        lr=settings.lr,
-        warmup_epochs=min(1.0, epochs / 10),
-        lr_milestones=(round(0.75 * epochs), round(0.9 * epochs)),
-        # λ0 rises only as the learning rate drops, as in the paper's recipe
-        rt_weights=(1.0, 5.0, 10.0),
-        rt_weight_milestones=(0, round(0.75 * epochs), round(0.9 * epochs)),
-        grad_clip_norm=settings.grad_clip_norm,
-        seed=settings.seed,
-        device="cpu",
-        amp=False,
-        max_iters=settings.steps,
-        checkpoint_every_iters=50,
-        log_every_iters=10,
-        progress=False,
-    )
+    run_recipe = recipe(run, settings, math.ceil(settings.steps / iters_per_epoch))
+    # the channels are normalised with the training frames' statistics
+    channels = ChannelConfig.from_frames((frame for frame, _ in train_set.samples), run.channels)
+    spec = run_recipe.model_spec(train, channels=channels, symmetric_classes=symmetric)
     run_dir = work_dir / run.name
     resume = (run_dir / "last.pt").is_file()
     load_start = load_average()
@@ -314,7 +314,7 @@ def execute(
     previous = json.loads(seconds_file.read_text())["seconds"] if resume and seconds_file.is_file() else 0.0
     started = time.perf_counter()
     try:
-        fit(model, train_set, config, out_dir=run_dir, resume=resume)
+        model = train_recipe(run_recipe, train_set, out_dir=run_dir, spec=spec, resume=resume).model
     finally:
         train_seconds = previous + time.perf_counter() - started
         if run_dir.is_dir():

@@ -2,7 +2,7 @@
 
 ``uni6d demo --quick`` trains ``uni6d_resnet18_fpn`` from scratch on 192x144 images, where the
 FPN and RPN convolutions and the RoI-Align backward over 256 channels are most of a step. This
-builds the quick demo's model (:func:`uni6d_tv.demo.run.demo_model_spec`) at each width of
+builds the quick demo's model (:meth:`uni6d_tv.demo.DemoSettings.model_spec`) at each width of
 ``--widths``, on batches of the demo's own synthetic scenes, and times alternating training
 steps (forward, ``sum(losses).backward()``, an SGD step). Reported: the median step of each
 width and its ratio to the 256-channel model's.
@@ -24,8 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import alternate, median_ms, start_run  # noqa: E402
 from uni6d_tv.datasets import BOPDataset  # noqa: E402
-from uni6d_tv.demo import DemoSettings  # noqa: E402
-from uni6d_tv.demo.run import _SPLIT, _demo_objects, demo_model_spec  # noqa: E402
+from uni6d_tv.demo import DEMO_SPLIT, DemoSettings, demo_objects  # noqa: E402
 from uni6d_tv.engine.data import collate_fn  # noqa: E402
 from uni6d_tv.engine.device import to_device  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
@@ -37,18 +36,19 @@ _BASELINE_WIDTH = 256
 
 def demo_batches(settings: DemoSettings, num_batches: int):
     """``num_batches`` training batches of the demo's scenes, and the dataset they came from."""
-    objects, _ = _demo_objects(settings.objects, settings.pattern_cycles, settings.texture)
+    data, batch_size = settings.data, settings.train.batch_size
+    objects, _ = demo_objects(data.objects, data.pattern_cycles, data.texture)
     root = Path(tempfile.mkdtemp(prefix="uni6d_bench_demo_"))
-    num_images = num_batches * settings.batch_size
+    num_images = num_batches * batch_size
     generate_dataset(
-        root, num_images=num_images, size=settings.image_size, objects=objects, seed=0, workers=1,
-        scene_config=SceneConfig(objects_per_image=settings.objects_per_image, background=settings.background),
-        split=_SPLIT, images_per_scene=num_images, save_clean_depth=False, progress=False,
+        root, num_images=num_images, size=data.image_size, objects=objects, seed=0, workers=1,
+        scene_config=SceneConfig(objects_per_image=data.objects_per_image, background=data.background),
+        split=DEMO_SPLIT, images_per_scene=num_images, save_clean_depth=False, progress=False,
     )  # fmt: skip
     label_map = {obj.obj_id: label for label, obj in enumerate(objects, start=1)}
-    dataset = BOPDataset(root, _SPLIT, label_map=label_map)
+    dataset = BOPDataset(root, DEMO_SPLIT, label_map=label_map)
     samples = [dataset[i] for i in range(num_images)]
-    batches = [collate_fn(samples[i : i + settings.batch_size]) for i in range(0, num_images, settings.batch_size)]
+    batches = [collate_fn(samples[i : i + batch_size]) for i in range(0, num_images, batch_size)]
     return batches, dataset, samples
 
 
@@ -64,10 +64,11 @@ def main(argv=None) -> None:
     widths = list(dict.fromkeys([_BASELINE_WIDTH, *args.widths]))
     settings = DemoSettings.quick()
     batches, dataset, samples = demo_batches(settings, args.batches)
-    width, height = settings.image_size
+    width, height = settings.data.image_size
     channels = ChannelConfig.from_frames((frame for frame, _ in samples), reference_size=(width, height))
-    print(f"the quick demo's model and {len(batches)} batches of {settings.batch_size} {width}x{height} scenes; "
-          f"heads {settings.mask_head_layers}, representation {settings.representation_size}")  # fmt: skip
+    heads = settings.model.kwargs
+    print(f"the quick demo's model and {len(batches)} batches of {settings.train.batch_size} {width}x{height} scenes; "
+          f"heads {heads['mask_head_layers']}, representation {heads['representation_size']}")  # fmt: skip
 
     def steps(model, optimizer):
         def run():
@@ -82,7 +83,8 @@ def main(argv=None) -> None:
     runs = {}
     for fpn in widths:
         torch.manual_seed(0)
-        model = demo_model_spec(replace(settings, fpn_channels=fpn), dataset, channels).build().to(device).train()
+        wider = replace(settings, model=settings.model.replace_kwargs(fpn_channels=fpn))
+        model = wider.model_spec(dataset, channels=channels).build().to(device).train()
         optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-3, momentum=0.9)
         runs[f"fpn {fpn}"] = steps(model, optimizer)
     times = alternate(runs, args.repeats, args.warmup, device)

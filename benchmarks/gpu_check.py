@@ -33,12 +33,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import load_average, print_header  # noqa: E402
 from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_CLASSES, YCBV_SYMMETRIC_IDS  # noqa: E402
-from uni6d_tv.engine import TrainConfig, fit  # noqa: E402
+from uni6d_tv.engine import ModelArgs, Recipe, TrainConfig, train_recipe  # noqa: E402
 from uni6d_tv.engine.data import collate_fn, spread_frames  # noqa: E402
 from uni6d_tv.engine.device import synchronize, to_device  # noqa: E402
 from uni6d_tv.engine.evaluate import evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
-from uni6d_tv.models import uni6d_resnet18_fpn, uni6d_resnet50_fpn  # noqa: E402
 
 
 def _stage(name: str, started: float) -> None:
@@ -77,19 +76,12 @@ _DRY_RUN_MODEL = dict(
 )
 
 
-def build(args, dataset: BOPDataset, symmetric, channels: ChannelConfig):
-    builder = uni6d_resnet18_fpn if args.arch == "resnet18" else uni6d_resnet50_fpn
-    height = args.size[1]
-    return builder(
-        **(_DRY_RUN_MODEL if args.dry_run else {}),
-        channels=channels,
-        weights_backbone=args.weights_backbone,
-        num_classes=dataset.classes.num_classes,
-        object_points=dataset.classes.object_points(),
-        symmetric_classes=symmetric,
-        min_size=height,
-        max_size=max(args.size),
-    )
+def recipe(args, config: TrainConfig) -> Recipe:
+    """The model the options name, at the scenes' size, trained with ``config``."""
+    arch = "uni6d_resnet18_fpn" if args.arch == "resnet18" else "uni6d_resnet50_fpn"
+    kwargs = {**(_DRY_RUN_MODEL if args.dry_run else {}), "weights_backbone": args.weights_backbone,
+              "min_size": args.size[1], "max_size": max(args.size)}  # fmt: skip
+    return Recipe(ModelArgs(arch, kwargs=kwargs), config)
 
 
 def seconds_per_step(model, dataset, config: TrainConfig, device: torch.device, steps: int) -> float:
@@ -174,8 +166,9 @@ def main(argv=None) -> None:
     channels = ChannelConfig.from_frames(spread_frames(train, 16), reference_size=tuple(args.size))
 
     probe = TrainConfig(batch_size=args.batch_size, workers=args.workers, amp=True)
-    torch.manual_seed(0)
-    per_step = seconds_per_step(build(args, train, symmetric, channels), train, probe, device, steps=1 if args.dry_run else 12)
+    torch.manual_seed(probe.seed)
+    probe_model = recipe(args, probe).model_spec(train, channels=channels, symmetric_classes=symmetric).build()
+    per_step = seconds_per_step(probe_model, train, probe, device, steps=1 if args.dry_run else 12)
     if args.budget_seconds is not None:
         # what is left after rendering and the probe, less the evaluation (an image costs less
         # than a training step's share) and the model builds
@@ -210,10 +203,9 @@ def main(argv=None) -> None:
         log_every_iters=20,
         progress=False,
     )
-    torch.manual_seed(0)
-    model = build(args, train, symmetric, channels)
     train_started = time.perf_counter()
-    fit(model, train, config, out_dir=args.out / "run")
+    model = train_recipe(recipe(args, config), train, out_dir=args.out / "run", channels=channels,
+                         data_kwargs={"symmetric_classes": symmetric}).model  # fmt: skip
     train_seconds = time.perf_counter() - train_started
     _stage(f"trained {steps} steps in {train_seconds:.0f} s", started)
 
