@@ -17,7 +17,7 @@ from hypothesis import given, settings as hypothesis_settings, strategies as st
 from uni6d_tv.cli.demo import settings_from_args
 from uni6d_tv.demo import DemoData, DemoSettings, MeanPoseBaseline, chordal_mean_rotation, demo_objects, run_demo
 from uni6d_tv.demo import cpu
-from uni6d_tv.engine import load_model
+from uni6d_tv.engine import TrainConfig, load_model
 from uni6d_tv.geometry import project, quaternion_to_rotation_matrix
 
 
@@ -174,6 +174,23 @@ def test_quick_is_smaller_than_full():
     assert quick.data.num_train * quick.train.epochs < full.data.num_train * full.train.epochs
     assert quick.data.image_size == full.data.image_size and quick.data.objects == full.data.objects
     assert quick.model == full.model
+
+
+def test_presets_keep_their_training_runs_and_model():
+    """The presets' recipes, as the demo trained them before the settings became a Recipe."""
+    shared = dict(batch_size=4, optimizer="adamw", lr=0.001, warmup_epochs=1.0, rt_weights=(1.0, 5.0),
+                  grad_clip_norm=10.0, amp=False, device="cpu")  # fmt: skip
+    presets = {DemoSettings.full: (24, 18), DemoSettings.quick: (9, 7), DemoSettings.real: (16, 12),
+               DemoSettings.real_quick: (6, 5)}  # fmt: skip
+    for preset, (epochs, milestone) in presets.items():
+        expected = TrainConfig(epochs=epochs, schedule_epochs=epochs, lr_milestones=(milestone,),
+                               rt_weight_milestones=(0, milestone), **shared)  # fmt: skip
+        assert preset().train == expected, preset.__name__
+        assert preset().model == DemoSettings.full().model, preset.__name__
+    model = DemoSettings.full().model
+    assert (model.arch, model.num_model_points) == ("uni6d_resnet18_fpn", 256)
+    assert {k: model.kwargs[k] for k in ("fpn_channels", "representation_size", "mask_head_layers", "loss_weights")} == {
+        "fpn_channels": 64, "representation_size": 256, "mask_head_layers": [128, 128], "loss_weights": {"abc": 1.0}}
 
 
 def test_earlier_outputs_are_kept_without_overwrite(tmp_path):

@@ -112,9 +112,10 @@ def _add_config_options(recipe: argparse._ArgumentGroup, run_control: argparse._
         else:  # a type or Optional[type]
             arguments["type"] = next(t for t in typing.get_args(kind) or (kind,) if t is not type(None))
             shown = "off" if default is None else f"{default:g}" if isinstance(default, float) else default
-        arguments["metavar"] = metavar or _METAVARS.get(arguments["type"], name.upper())
-        if "choices" in config_field.metadata:
+        if "choices" in config_field.metadata:  # shown as {a,b}
             arguments["choices"] = config_field.metadata["choices"]
+        else:
+            arguments["metavar"] = metavar or _METAVARS.get(arguments["type"], name.upper())
         group.add_argument(option, help=f"{text} (default {shown})", **arguments)
 
 
