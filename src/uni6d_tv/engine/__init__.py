@@ -6,18 +6,20 @@ on one process or under ``torchrun``; checkpoints hold the model's builder spec 
 :func:`load_model` rebuilds it from the file alone. :func:`evaluate` scores a pose model on a
 dataset with :mod:`uni6d_tv.metrics`; :func:`predict` and
 :func:`write_predictions` serve ``uni6d predict`` (its pictures are :mod:`uni6d_tv.overlay`'s).
+A :class:`Recipe` (the model's arguments and a :class:`TrainConfig`) and :func:`train_recipe`
+do the steps from the measured channels to the trained model in one call, as ``uni6d train``
+and ``uni6d demo`` do.
 
 Example::
 
     from uni6d_tv import ChannelConfig
     from uni6d_tv.datasets import BOPDataset
-    from uni6d_tv.engine import TrainConfig, fit, evaluate, model_spec_for
+    from uni6d_tv.engine import ModelArgs, Recipe, TrainConfig, evaluate, train_recipe
 
     data = BOPDataset("data/synth", "train_synt")
-    spec = model_spec_for(data, "uni6d_resnet18_fpn", channels=ChannelConfig(), num_model_points=500)
-    model = spec.build()
-    fit(model, data, TrainConfig(epochs=40), out_dir="runs/r18", model_spec=spec)
-    print(evaluate(model, BOPDataset("data/synth", "test")).report)
+    recipe = Recipe(ModelArgs("uni6d_resnet18_fpn", num_model_points=500), TrainConfig(epochs=40))
+    run = train_recipe(recipe, data, channels=ChannelConfig(), out_dir="runs/r18")
+    print(evaluate(run.model, BOPDataset("data/synth", "test")).report)
 
 Each name below loads its module on first use (:mod:`uni6d_tv._lazy`), so the ``uni6d``
 command modules (:mod:`uni6d_tv.cli`) import their parts without loading torch first.

@@ -5,16 +5,10 @@ input channels on the training frames, turn the model's arguments into a :class:
 for the dataset's classes, seed torch, build the model and :func:`fit` it. :class:`Recipe`
 holds what they choose, :func:`train_recipe` does the steps, so there is one place for them.
 
-Example::
-
-    from uni6d_tv import ChannelConfig
-    from uni6d_tv.datasets import BOPDataset
-    from uni6d_tv.engine import ModelArgs, Recipe, TrainConfig, train_recipe
-
-    data = BOPDataset("data/synth", "train_synt")
-    recipe = Recipe(ModelArgs("uni6d_resnet18_fpn", num_model_points=500), TrainConfig(epochs=40))
-    run = train_recipe(recipe, data, channels=ChannelConfig.from_frames(...), out_dir="runs/r18")
-    print(run.spec.arch, run.fit.checkpoint)
+Its data part is what the recipe's user makes the training data from: the demo's
+:class:`~uni6d_tv.demo.DemoData` (:class:`~uni6d_tv.demo.DemoSettings` is the demo's recipe);
+``uni6d train`` reads a dataset from disk and leaves it None. The package docstring
+(:mod:`uni6d_tv.engine`) has an example.
 """
 
 from __future__ import annotations
