@@ -123,8 +123,10 @@ def _config_from_args(args: argparse.Namespace, base: Dict[str, Any]):
     """``base`` with the :class:`~uni6d_tv.engine.TrainConfig` fields the options set."""
     from ..engine.config import TrainConfig
 
-    given = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if hasattr(args, f.name)}
-    return TrainConfig.from_dict({**base, **given})
+    known = [f.name for f in fields(TrainConfig)]
+    given = {name: getattr(args, name) for name in known if hasattr(args, name)}
+    # a checkpoint of an older release may hold fields that TrainConfig no longer has
+    return TrainConfig.from_dict({**{k: v for k, v in base.items() if k in known}, **given})
 
 
 def _model_args(args: argparse.Namespace, dataset):

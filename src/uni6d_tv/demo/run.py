@@ -214,7 +214,8 @@ def run_demo(
     phase = time.perf_counter()
     # the spec reads the classes and object points from the BOP dataset, not the decoded samples
     spec = settings.model_spec(train_set, channels=channels)
-    trained = train_recipe(settings, train_data, out_dir=out_dir / _TRAIN, spec=spec, metadata=classes.checkpoint_metadata())
+    metadata = classes.checkpoint_metadata()
+    trained = train_recipe(settings, train_data, out_dir=out_dir / _TRAIN, spec=spec, metadata=metadata)
     model, fit_result = trained.model, trained.fit
     seconds["train"] = time.perf_counter() - phase
     if pose_source is not None:

@@ -181,7 +181,8 @@ class DemoSettings(Recipe):
     def to_dict(self) -> Dict[str, Any]:
         """The settings as JSON-ready data, in the form :meth:`from_dict` reads."""
         data = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.data).items()}
-        model = {"arch": self.model.arch, "num_model_points": self.model.num_model_points, "kwargs": dict(self.model.kwargs)}
+        args = self.model
+        model = {"arch": args.arch, "num_model_points": args.num_model_points, "kwargs": dict(args.kwargs)}
         return {"data": data, "model": model, "train": self.train.to_dict()}
 
     @classmethod

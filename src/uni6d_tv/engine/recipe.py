@@ -51,7 +51,9 @@ class ModelArgs:
         if not isinstance(self.arch, str) or not self.arch:
             raise TypeError(f"ModelArgs.arch must be a builder name, got {self.arch!r}")
         if not isinstance(self.kwargs, Mapping):
-            raise TypeError(f"ModelArgs.kwargs must be a mapping of builder arguments, got {type(self.kwargs).__name__}")
+            raise TypeError(
+                f"ModelArgs.kwargs must be a mapping of builder arguments, got {type(self.kwargs).__name__}"
+            )
         clashes = sorted(set(self.kwargs) & set(_DATA_KWARGS))
         if clashes:
             raise ValueError(f"ModelArgs.kwargs sets {clashes}, which the dataset and its channels decide")
