@@ -206,7 +206,7 @@ def test_a_valid_sample_still_trains(model, sample):
         (dict(representation_size=10**9), ValueError, r"representation_size=1000000000 is out of range"),
         (dict(box_score_thresh=2), ValueError, r"box_score_thresh=2 is out of range: expected float in \[0.0, 1.0\]"),
         (dict(box_nms_thresh=math.nan), ValueError, "box_nms_thresh=nan is out of range"),
-        (dict(mask_head_layers=[256] * 100), TypeError, "list of 1 to 16 ints"),
+        (dict(mask_head_layers=[256] * 100), ValueError, "up to 16 ints"),
         (dict(min_size=(64, "a")), TypeError, "min_size='a' must be an int"),
         (dict(rpn_bg_iou_thresh=0.9), ValueError, "rpn_bg_iou_thresh=0.9 must not exceed rpn_fg_iou_thresh=0.7"),
         (dict(num_classes=1.5), TypeError, "num_classes=1.5 must be an int"),

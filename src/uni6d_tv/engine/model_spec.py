@@ -9,7 +9,7 @@ mismatches. :func:`check_model_kwargs` checks the builder's arguments before any
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 import torch
@@ -139,7 +139,9 @@ def model_spec_for(
         ModelSpec: ``arch`` with the kwargs.
     """
     if num_model_points is not None:  # before sampling that many points per class
-        _check_range("num_model_points", num_model_points)
+        from ..models.options import Uni6DOptions
+
+        Uni6DOptions(num_model_points=num_model_points)
     classes = dataset.classes
     symmetric = classes.symmetric if symmetric_classes is None else symmetric_classes
     spec_kwargs: Dict[str, Any] = {
@@ -163,18 +165,14 @@ def _summary(value: Any) -> str:
     return repr(value)
 
 
-# Sane ranges of the builder kwargs that size the network or steer detection, checked before
-# anything is allocated: a checkpoint's spec is data, and representation_size=10**9 would ask
-# for terabytes. Each entry: (kind, low, high): "int" and "float" a number in the inclusive range,
-# "ints" an int or a list of 1-16 ints in it, "bool" True or False (the range unused).
+# Sane ranges of the torchvision builder kwargs that size the network or steer detection, checked
+# before anything is allocated: a checkpoint's spec is data, and a width of 10**9 would ask for
+# terabytes (Uni6D's own options are Uni6DOptions' to check). Each entry: (kind, low, high):
+# "int" and "float" a number in the inclusive range, "ints" an int or a list of 1-16 ints in it.
 _PROBABILITY = ("float", 0.0, 1.0)
 _COUNT = ("int", 1, 100_000)
 _KWARG_RANGES: Dict[str, Tuple[str, float, float]] = {
     "num_classes": ("int", 2, 10_000),
-    "representation_size": ("int", 1, 16_384),
-    "mask_head_layers": ("ints", 1, 4_096),
-    "num_model_points": _COUNT,
-    "abc_rois_per_image": _COUNT,
     "trainable_backbone_layers": ("int", 0, 5),
     "min_size": ("ints", 1, 10_000),
     "max_size": ("int", 1, 10_000),
@@ -195,13 +193,10 @@ _KWARG_RANGES: Dict[str, Tuple[str, float, float]] = {
     "box_fg_iou_thresh": _PROBABILITY,
     "box_bg_iou_thresh": _PROBABILITY,
     "box_positive_fraction": _PROBABILITY,
-    "return_obj_coords": ("bool", 0, 1),
-    "rt_input_geometry": ("bool", 0, 1),
-    "abc_input_colour": ("bool", 0, 1),
     "fpn_channels": ("int", 1, 4_096),
 }
 # kwargs whose None means "the default" (or "all", for abc_rois_per_image)
-_NONE_ALLOWED = {"num_classes", "abc_rois_per_image", "trainable_backbone_layers"}
+_NONE_ALLOWED = {"num_classes", "trainable_backbone_layers"}
 
 
 def _accepted_kwargs(builder: Any) -> Optional[Dict[str, Any]]:
@@ -238,10 +233,6 @@ def _check_range(name: str, value: Any) -> None:
     if value is None and name in _NONE_ALLOWED:
         return
     kind, low, high = _KWARG_RANGES[name]
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise TypeError(f"model kwarg {name}={value!r} must be True or False")
-        return
     if kind == "ints":
         values = [value] if isinstance(value, int) and not isinstance(value, bool) else value
         if not isinstance(values, (list, tuple)) or not values or len(values) > 16:
@@ -288,6 +279,12 @@ def check_model_kwargs(arch: str, kwargs: Mapping[str, Any]) -> None:
     for name, value in kwargs.items():
         if name in _KWARG_RANGES:
             _check_range(name, value)
+    if arch.startswith("uni6d"):
+        # Uni6D's own options are checked where the model checks them, before it allocates
+        from ..models.options import Uni6DOptions
+
+        own = {f.name for f in fields(Uni6DOptions)}
+        Uni6DOptions(**{name: value for name, value in kwargs.items() if name in own})
     for stage in ("rpn", "box"):
         keys = (f"{stage}_fg_iou_thresh", f"{stage}_bg_iou_thresh")
         fg, bg = (kwargs.get(key, (accepted or {}).get(key)) for key in keys)
