@@ -80,8 +80,8 @@ def pixel_rays(K: np.ndarray, us: np.ndarray, vs: np.ndarray, rotation: np.ndarr
     M = np.linalg.inv(np.asarray(K, dtype=np.float64))
     if rotation is not None:
         M = rotation.T @ M
-    # outer products, not a tall [M, 3] x [3, 3] matmul: BLAS threads those, which measured
-    # ~100x slower when generator processes already keep every core busy
+    # outer products, not a tall [M, 3] x [3, 3] matmul: BLAS threads those, which is far slower
+    # when generator processes already keep every core busy
     return np.outer(us, M[:, 0]) + np.outer(vs, M[:, 1]) + M[:, 2]
 
 

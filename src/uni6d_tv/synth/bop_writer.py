@@ -51,8 +51,9 @@ __all__ = [
 DEPTH_SCALE = 0.1
 DEFAULT_SPLIT = "train_synt"
 
-# measured on these images: run-length coding is the fastest and smallest for RGB, zlib level 1
-# for depth, and 1-bit PNGs (read back as 0/255 by OpenCV, as bool by PIL) ~6x faster for masks
+# chosen by writing these images every way: run-length coding is the fastest and smallest for
+# RGB, zlib level 1 for depth, and 1-bit PNGs (read back as 0/255 by OpenCV, as bool by PIL) the
+# fastest for masks
 _PNG_RGB = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 _PNG_DEPTH = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 _PNG_MASK = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_BILEVEL, 1]

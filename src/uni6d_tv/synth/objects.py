@@ -53,12 +53,13 @@ __all__ = [
 #: :data:`~uni6d_tv.datasets.object_models.BOP_YCBV_SYMMETRIC_IDS`).
 YCBV_SYMMETRIC_NAMES = tuple(YCBV_CLASSES[i - 1] for i in YCBV_SYMMETRIC_IDS)
 
-#: Periods of the procedural pattern's cosines over an object's size (measured in BENCHMARKS.md).
+#: Periods of the procedural pattern's cosines over an object's size (``benchmarks/synth_appearance.py``
+#: compares the choices).
 PATTERN_CYCLES = 2.0
 
 #: Weight of the positional colour ramp of :func:`gradient_appearance` against the class colour:
-#: 0.7 made the objects hard to tell apart at the quick demo's budget (bbox mAP 13.4), 0.35
-#: did not (42.7; BENCHMARKS.md).
+#: a stronger ramp drowns the class colour, and the objects become hard to tell apart at the
+#: quick demo's budget.
 GRADIENT_STRENGTH = 0.35
 
 #: What untextured built-in objects are painted with: ``"pattern"`` (:func:`pattern_appearance`)
@@ -347,7 +348,7 @@ def _load_mesh(path: Path, texture_size: int) -> Tuple[trimesh.Trimesh, Optional
         texture = _read_texture(texture_file, texture_size) if texture_file is not None else None
     except Exception as exc:  # noqa: BLE001 - PIL and cv2 raise many types; re-raised with the file
         raise ValueError(f"cannot load the texture of mesh {path}: {exc}") from exc
-    # decoding the texture here at a reduced size is ~10x faster than trimesh's full-size decode
+    # decoding the texture here at a reduced size is much faster than trimesh's full-size decode
     mesh = load_mesh(path, textures=texture is None)
     image = getattr(getattr(mesh.visual, "material", None), "image", None) if texture is None else None
     if image is not None:

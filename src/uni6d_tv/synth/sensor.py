@@ -18,7 +18,7 @@ The model is physical and has few parameters, each one effect of a structured-li
   the depth image is shifted by a whole number of pixels, at most ``misalignment`` away.
 
 :meth:`DepthNoise.structured_light` holds the parameters fitted to real YCB-Video frames
-(``benchmarks/fit_sensor_model.py``; BENCHMARKS.md, "Depth sensor model").
+(``benchmarks/fit_sensor_model.py``, which also reports how well the fit matches).
 
 Convention: depth is the camera ``z`` in metres, 0 = missing; pixel ``(u, v) = (column, row)``
 with integer pixel centres; ``K`` is the OpenCV intrinsics matrix.

@@ -20,14 +20,8 @@ from torchvision import tv_tensors
 from torchvision.transforms import v2
 
 from ..tv_tensors import ObjectCoordinates, RGBDFrame
-from .transforms import (
-    INSTANCE_KEYS,
-    RandomBackground,
-    RandomCropAroundObjects,
-    RandomErasingRGBD,
-    SanitizeInstances,
-    instance_fields,
-)
+from . import transforms as uni6d_transforms
+from .transforms import INSTANCE_KEYS, instance_fields
 
 __all__ = [
     "SUPPORTED_TRANSFORMS",
@@ -78,10 +72,10 @@ SUPPORTED_TRANSFORMS: Set[Type[nn.Module]] = {
     v2.ToDtype,
     v2.Identity,
     # Uni6D
-    RandomCropAroundObjects,
-    RandomBackground,
-    RandomErasingRGBD,
-    SanitizeInstances,
+    uni6d_transforms.RandomCropAroundObjects,
+    uni6d_transforms.RandomBackground,
+    uni6d_transforms.RandomErasingRGBD,
+    uni6d_transforms.SanitizeInstances,
 }
 """Transform classes known to move a whole Uni6D sample consistently (matched by exact type)."""
 
