@@ -165,10 +165,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run the checks; return 0 when every one is identical, 1 on a difference, 2 when a side fails."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.num_images < 2 or args.epochs < 1 or args.threads < 1:
-        raise SystemExit("--num-images must be at least 2, --epochs and --threads at least 1")
+        parser.error("--num-images must be at least 2, --epochs and --threads at least 1")
     print("command: " + " ".join([Path(sys.argv[0]).name] + (sys.argv[1:] if argv is None else list(argv))), flush=True)
+    try:
+        return _compare(args)
+    except (ValueError, RuntimeError) as exc:
+        print(f"behaviour_identity: {exc}", file=sys.stderr)
+        return 2
+
+
+def _compare(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="uni6d_identity_") as tmp:
         scratch = Path(tmp)
         work = args.work.resolve() if args.work else scratch / "work"
