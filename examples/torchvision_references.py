@@ -27,7 +27,8 @@ for your torchvision version), then::
 
 ``--references`` may also come from the ``TORCHVISION_REFERENCES`` environment variable.
 ``--train-split`` / ``--val-split`` (default ``train_synt`` / ``test_synt``) name the BOP
-splits that stand in for COCO's ``train`` / ``val``. docs/torchvision_references.md lists the flags that work.
+splits that stand in for COCO's ``train`` / ``val``. ``docs/torchvision_references.md`` lists the
+flags that work.
 """
 
 import argparse
