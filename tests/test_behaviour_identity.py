@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -19,6 +20,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=900)
 
 
+@pytest.mark.slow
 def test_this_checkout_against_itself_is_identical():
     result = _run("--old", str(REPO), "--new", str(REPO), *TINY)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -27,6 +29,7 @@ def test_this_checkout_against_itself_is_identical():
     assert result.stdout.rstrip().endswith("behaviour identical")
 
 
+@pytest.mark.slow
 def test_another_seed_on_one_side_is_reported_as_a_difference():
     result = _run("--old", str(REPO), "--new", str(REPO), "--new-seed", "1", *TINY)
     assert result.returncode == 1, result.stdout + result.stderr
