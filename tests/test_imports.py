@@ -136,7 +136,11 @@ def _import_graph() -> dict:
             elif isinstance(node, ast.ImportFrom):
                 base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
                 module = ".".join(base + ([node.module] if node.module else []))
-                targets = [module] + [f"{module}.{alias.name}" for alias in node.names]
+                names = [f"{module}.{alias.name}" for alias in node.names]
+                submodules = [n for n in names if n in paths]
+                # the module itself only where a name is not a submodule: ``from . import x``
+                # of a submodule x reads no more of the package than importing x does
+                targets = submodules + ([module] if len(submodules) < len(names) else [])
             else:
                 continue
             imported.update(t for t in targets if t in paths and t != name)
@@ -180,6 +184,8 @@ def test_the_import_graph_finds_relative_and_function_level_imports():
     assert "uni6d_tv.frame" in graph["uni6d_tv"]  # under if TYPE_CHECKING:, relative
     assert "uni6d_tv.models.roi_heads" in graph["uni6d_tv.models"]  # from .roi_heads import ...
     assert "uni6d_tv.geometry" in graph["uni6d_tv.frame"]  # from .geometry import ...
+    assert "uni6d_tv.metrics.bop_errors" in graph["uni6d_tv.metrics.bop"]  # from . import bop_errors
+    assert "uni6d_tv.metrics" not in graph["uni6d_tv.metrics.bop"]
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
