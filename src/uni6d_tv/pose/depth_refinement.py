@@ -1,0 +1,297 @@
+"""Refinement of poses on a frame's depth inside each detection's mask, at full resolution,
+from one start or many (:func:`refine_on_depth`).
+
+Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; boxes in the camera points'
+pixels (torchvision's box convention).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from ..geometry import transform_points
+from .box_points import ObservedPoints, distinct_pixel_count, sample_box_points
+from .icp import _point_to_plane_step, _trimmed, correspondence_residual, depth_residual, nearest_model_points, visible_model_points
+from .rigid_fit import RigidFit, _check_min_points, _check_start_pose
+
+__all__ = ["Correspondences", "refine_on_depth"]
+
+
+# the coarse steps start far from the pose: a back face matched there pulls hardest, so they
+# keep only the front layer; the fine steps keep every front point, for the accuracy
+_COARSE_VISIBILITY = dict(cells=8, depth_margin=0.15, max_slope=0.0)
+_FINE_VISIBILITY = dict(cells=16, depth_margin=0.05, max_slope=45.0)
+
+
+class Correspondences(NamedTuple):
+    """Object coordinates paired with camera points (e.g. the abc head's on its RoI grid).
+
+    Attributes:
+        obj_points (Tensor): ``[K, N, 3]`` object-frame points.
+        cam_points (Tensor): ``[K, N, 3]`` their camera-frame correspondences.
+        weights (Tensor): ``[K, N]`` non-negative weights.
+    """
+
+    obj_points: Tensor
+    cam_points: Tensor
+    weights: Tensor
+
+
+def _stride(points: Tensor, count: int) -> Tensor:
+    """``points[:, idx]`` at ``count`` evenly strided indices of the second dim (all if fewer)."""
+    if points.shape[1] <= count:
+        return points
+    index = torch.linspace(0, points.shape[1] - 1, count, device=points.device).round().long()
+    return points[:, index]
+
+
+def _weighted_median(values: Tensor, weights: Tensor) -> Tensor:
+    """``[K]`` median of each row's values that carry weight; NaN where none does."""
+    masked = torch.where(weights > 0, values, torch.full_like(values, float("nan")))
+    return masked.nanmedian(dim=-1).values
+
+
+def _compact(observed: ObservedPoints) -> ObservedPoints:
+    """The weighted points of each row first, truncated to the largest count of any row."""
+    counted = observed.weights > 0
+    order = counted.to(torch.int8).argsort(dim=1, descending=True, stable=True)[:, : max(int(counted.sum(1).max()), 1)]
+    return ObservedPoints(*(x.gather(1, order[..., None].expand(-1, -1, 3)) if x.ndim == 3 else x.gather(1, order) for x in observed))
+
+
+def _robust_icp(
+    model_points: Tensor,
+    observed: ObservedPoints,
+    R: Tensor,
+    t: Tensor,
+    active: Tensor,
+    *,
+    iterations: int,
+    keep: float,
+    min_scale: float,
+    tolerance: Tuple[float, float],
+    point_weight: float,
+    visibility: dict,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Point-to-plane ICP of the visible model points, with trimming and Cauchy weights; each
+    row stops once a step moves it less than ``tolerance`` (radians, metres). Returns the
+    poses and which rows failed (a non-finite step)."""
+    failed = torch.zeros_like(active)
+    running = active.clone()
+    for _ in range(iterations):
+        rows = torch.where(running)[0]
+        if rows.numel() == 0:
+            break
+        model, Rr, tr = model_points[rows], R[rows], t[rows]
+        points, normals, weights = observed.points[rows], observed.normals[rows], observed.weights[rows]
+        visible = visible_model_points(model, Rr, tr, **visibility)
+        # the visible points first, so the search covers only as many columns as the row with most
+        order = visible.to(torch.int8).argsort(dim=1, descending=True, stable=True)[:, : int(visible.sum(1).max())]
+        front = model.gather(1, order[..., None].expand(-1, -1, 3))
+        matched, distance = nearest_model_points(front, Rr, tr, points, visible=visible.gather(1, order))
+        kept = _trimmed(distance, weights, keep)
+        residual = ((transform_points(Rr, tr, matched) - points) * normals).sum(dim=-1)
+        spread = torch.nan_to_num(1.4826 * _weighted_median(residual.abs(), kept), nan=min_scale).clamp_min(min_scale)
+        robust = kept / (1 + (residual / spread[:, None]).square())
+        R_new, t_new = _point_to_plane_step(matched, points, normals, robust, Rr, tr, point_weight)
+        finite = torch.isfinite(R_new).all(dim=(1, 2)) & torch.isfinite(t_new).all(dim=1)
+        R_new = torch.where(finite[:, None, None], R_new, Rr)
+        t_new = torch.where(finite[:, None], t_new, tr)
+        cos = (((Rr.transpose(1, 2) @ R_new).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1)
+        settled = (torch.arccos(cos) < tolerance[0]) & ((t_new - tr).norm(dim=-1) < tolerance[1])
+        R, t = R.index_copy(0, rows, R_new), t.index_copy(0, rows, t_new)
+        failed = failed.index_copy(0, rows, failed[rows] | ~finite)
+        running = running.index_copy(0, rows, running[rows] & finite & ~settled)
+    return R, t, failed
+
+
+def _recentred(model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor) -> Tensor:
+    """Translations that put the visible model points' centroid on the observed points'."""
+    visible = visible_model_points(model_points, R, t).to(model_points.dtype)
+    model_centre = (visible[..., None] * transform_points(R, t, model_points)).sum(1) / visible.sum(1, keepdim=True).clamp_min(1)
+    w = observed.weights
+    observed_centre = (w[..., None] * observed.points).sum(1) / w.sum(1, keepdim=True).clamp_min(1e-12)
+    has_points = (w > 0).any(dim=1, keepdim=True)
+    return torch.where(has_points, t + observed_centre - model_centre, t)
+
+
+def _start_score(model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor, keep: float, correspondences, weight: float) -> Tensor:
+    """:func:`depth_residual` against the visible model points, plus ``weight`` times
+    :func:`correspondence_residual` when correspondences are given."""
+    score = depth_residual(model_points, observed.points, observed.weights, R, t, keep=keep, visible=True)
+    if correspondences is not None and weight > 0:
+        score = score + weight * correspondence_residual(*correspondences, R, t, keep=keep)
+    return score
+
+
+def refine_on_depth(
+    model_points: Tensor,
+    camera_points: Tensor,
+    mask_probs: Tensor,
+    boxes: Tensor,
+    image_index: Tensor,
+    rotations: Tensor,
+    translations: Tensor,
+    *,
+    num_points: int = 1024,
+    mask_threshold: float = 0.5,
+    turns: Optional[Tensor] = None,
+    correspondences: Optional[Correspondences] = None,
+    correspondence_weight: float = 0.0,
+    recentre: bool = True,
+    coarse_points: int = 128,
+    coarse_iterations: int = 10,
+    iterations: int = 20,
+    keep: float = 0.9,
+    min_scale: float = 0.002,
+    tolerance: Tuple[float, float] = (5e-4, 1e-4),
+    point_weight: float = 0.1,
+    fine_point_weight: float = 0.01,
+    min_points: int = 16,
+    observed: Optional[ObservedPoints] = None,
+) -> RigidFit:
+    """Refine poses against the frame's depth inside each detection's mask, at full resolution.
+
+    1. **Observed points**: up to ``num_points`` per detection on an even lattice of its box
+       (:func:`sample_box_points`), weighted by the mask probability and valid depth, with
+       normals from the full-resolution depth; points on depth edges (mixed pixels along
+       silhouettes) are dropped.
+    2. **Starts**: the given pose, or with ``turns`` the given pose turned by each of them in
+       the object frame (``R T_h``, the model's centroid kept where the given pose put it);
+       with ``recentre`` each start's translation first moves the visible model points'
+       centroid onto the observed points' (a coarse global step that takes out most of a
+       translation error).
+    3. **Coarse**: ``coarse_iterations`` ICP steps from every start on ``coarse_points`` model
+       points and a quarter of the observed points; the start whose result leaves the
+       smallest residual (the visible model's trimmed depth residual, plus
+       ``correspondence_weight`` times the residual of ``correspondences``) is kept.
+    4. **Fine**: ICP on every model point and observed point until a step moves the pose less
+       than ``tolerance``, at most ``iterations`` steps; each detection stops on its own.
+
+    Every ICP step pairs each observed point with the nearest model point that the camera
+    sees under the current pose (:func:`visible_model_points`), so back faces never match the
+    observed surface; drops the ``1 - keep`` farthest pairs; weights the rest by a Cauchy
+    kernel of their point-to-plane residual (scale: 1.4826 times their median, at least
+    ``min_scale``); and takes one Gauss-Newton point-to-plane step.
+
+    Convention: metres; OpenCV camera frame; ``x_cam = R x_obj + t``; boxes are in the camera
+    points' pixels (torchvision's box convention, see :func:`sample_box_points`).
+
+    Args:
+        model_points (Tensor): ``[K, P, 3]`` each detection's object model points.
+        camera_points (Tensor): ``[B, 3, H, W]`` the frames' camera points ``(x, y, d)`` at full
+            resolution (metres; 0 where depth is missing).
+        mask_probs (Tensor): ``[K, M, M]`` box-local mask probabilities.
+        boxes (Tensor): ``[K, 4]`` ``(x1, y1, x2, y2)`` in the camera points' pixels.
+        image_index (Tensor): ``[K]`` int64, the image of each detection.
+        rotations (Tensor): ``[K, 3, 3]`` starting rotations (proper).
+        translations (Tensor): ``[K, 3]`` starting translations (metres).
+        num_points (int): observed points per detection, at most.
+        mask_threshold (float): mask probability below which a pixel does not count.
+        turns (Tensor, optional): ``[H, 3, 3]`` object-frame rotations to start from (e.g.
+            :func:`cube_rotations`); default the given pose alone.
+        correspondences (Correspondences, optional): for the choice among starts.
+        correspondence_weight (float): their residual's weight in that choice, ``>= 0``.
+        recentre (bool): the coarse translation step of 2.
+        coarse_points (int): model points in the coarse steps.
+        coarse_iterations (int): ICP steps from each start (0 skips the coarse stage).
+        iterations (int): the fine stage's cap.
+        keep (float): fraction of the weighted pairs kept each step, in ``(0, 1]``.
+        min_scale (float): the robust kernel's smallest scale, metres (the depth noise).
+        tolerance (tuple[float, float]): a detection stops once a step turns it less than
+            ``tolerance[0]`` radians and moves it less than ``tolerance[1]`` metres.
+        min_points (int): fewer distinct weighted pixels keep the starting pose, not valid.
+        observed (ObservedPoints, optional): :func:`sample_box_points` of these inputs, when the
+            caller has sampled them already (with ``num_points`` and ``mask_threshold``); refines
+            of several starts on the same detections then sample once.
+
+    Returns:
+        RigidFit: ``rotations [K, 3, 3]`` (proper), ``translations [K, 3]`` and ``valid [K]``:
+        False where fewer than ``min_points`` distinct pixels counted or a step failed; such
+        rows hold the starting pose.
+    """
+    num = boxes.shape[0] if boxes.ndim == 2 else -1
+    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3 or model_points.shape[1] == 0:
+        raise ValueError(f"model_points must be [K={num}, P, 3] with P >= 1, got {tuple(model_points.shape)}")
+    if not torch.isfinite(model_points).all():
+        raise ValueError("model_points holds NaN or inf")
+    _check_start_pose(rotations, translations, num)
+    _check_min_points(min_points)
+    if not (0 < keep <= 1) or iterations < 0 or coarse_iterations < 0 or coarse_points < 1 or not min_scale > 0:
+        raise ValueError(
+            f"keep must be in (0, 1], iterations and coarse_iterations >= 0, coarse_points >= 1 and min_scale > 0, "
+            f"got {keep}, {iterations}, {coarse_iterations}, {coarse_points} and {min_scale}"
+        )
+    if not (math.isfinite(correspondence_weight) and correspondence_weight >= 0):
+        raise ValueError(f"correspondence_weight must be finite and >= 0, got {correspondence_weight}")
+    if turns is not None:
+        if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
+            raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
+        _check_start_pose(turns, torch.zeros(turns.shape[0], 3, dtype=turns.dtype, device=turns.device), turns.shape[0], "turns")
+    if observed is None:
+        observed = sample_box_points(
+            camera_points, mask_probs, boxes, image_index, num_points=num_points, mask_threshold=mask_threshold
+        )
+    elif observed.weights.shape[0] != num or observed.points.shape != (*observed.weights.shape, 3):
+        raise ValueError(
+            f"observed must be sample_box_points of the K={num} detections, got points {tuple(observed.points.shape)} "
+            f"and weights {tuple(observed.weights.shape)}"
+        )
+    if num == 0:
+        return RigidFit(rotations, translations, torch.zeros(0, dtype=torch.bool, device=rotations.device))
+    valid = distinct_pixel_count(observed.pixels, observed.weights) >= min_points
+    dtype = rotations.dtype
+    # one dtype, the camera points'; each Gauss-Newton step solves in float64 all the same
+    work = camera_points.dtype
+    model = model_points.to(work)
+    R, t = rotations.to(work), translations.to(work)
+    if turns is None:
+        turns = torch.eye(3, dtype=R.dtype, device=R.device)[None]
+    centroid = model.mean(dim=1)
+    placed_centroid = (R @ centroid[..., None])[..., 0] + t
+    R = (R[:, None] @ turns.to(R)[None]).flatten(0, 1)  # [K*H, 3, 3], detection-major
+    t = placed_centroid.repeat_interleave(turns.shape[0], 0) - (R @ centroid.repeat_interleave(turns.shape[0], 0)[..., None])[..., 0]
+    observed = _compact(observed)
+    if recentre:
+        # each start twice: as it is, and moved onto the observed points, for occlusion and a
+        # truncated view shift the observed centroid and only the residual can tell which is right
+        starts = turns.shape[0]
+        model_h = model.repeat_interleave(starts, 0)
+        observed_h = ObservedPoints(*(x.repeat_interleave(starts, 0) for x in observed))
+        moved = _recentred(model_h, observed_h, R, t)
+        R = torch.stack((R.view(num, starts, 3, 3), R.view(num, starts, 3, 3)), dim=2).flatten(0, 2)
+        t = torch.stack((t.view(num, starts, 3), moved.view(num, starts, 3)), dim=2).flatten(0, 2)
+    hypotheses = R.shape[0] // max(num, 1) if num else 1
+
+    def each(x):
+        return x if hypotheses == 1 else x.repeat_interleave(hypotheses, dim=0)
+
+    starts_observed = ObservedPoints(*(each(x) for x in observed))
+    starts_model = each(model)
+    failed = torch.zeros(num * hypotheses, dtype=torch.bool, device=R.device)
+    if coarse_iterations > 0:
+        coarse_observed = ObservedPoints(*(x[:, ::4] for x in starts_observed))
+        R, t, failed = _robust_icp(
+            _stride(starts_model, coarse_points), coarse_observed, R, t, each(valid), iterations=coarse_iterations,
+            keep=keep, min_scale=min_scale, tolerance=tolerance, point_weight=point_weight, visibility=_COARSE_VISIBILITY,
+        )  # fmt: skip
+    if hypotheses > 1:
+        scores = _start_score(
+            starts_model, starts_observed, R, t, keep,
+            None if correspondences is None else Correspondences(*(each(x.to(work)) for x in correspondences)),
+            correspondence_weight,
+        ).view(num, hypotheses)  # fmt: skip
+        scores = torch.where(failed.view(num, hypotheses), torch.full_like(scores, float("inf")), scores)
+        best = scores.argmin(dim=1) + hypotheses * torch.arange(num, device=R.device)
+        R, t, failed = R[best], t[best], failed[best]
+    R, t, fine_failed = _robust_icp(
+        model, observed, R, t, valid & ~failed, iterations=iterations, keep=keep, min_scale=min_scale,
+        tolerance=tolerance, point_weight=fine_point_weight, visibility=_FINE_VISIBILITY,
+    )
+    valid = valid & ~failed & ~fine_failed
+    R = torch.where(valid[:, None, None], R, rotations.to(work))
+    t = torch.where(valid[:, None], t, translations.to(work))
+    return RigidFit(R.to(dtype), t.to(translations.dtype), valid)
