@@ -140,8 +140,8 @@ def abc_pose(frame: Tensor, detections: Dict[str, Tensor]) -> Tuple[Tensor, Tens
         ``fallback [N]`` bool.
     """
     from .frame import FRAME_LAYOUT
-    from .models.pose_sources import IRLS_ITERATIONS, IRLS_SCALE_M, MASK_THRESHOLD, MIN_FIT_PIXELS
-    from .pose import distinct_pixel_count, fit_rigid_horn_irls, roi_grid_pixels, sample_roi_grid
+    from .models.pose_sources import MASK_THRESHOLD, fit_abc_pose
+    from .pose import Correspondences, fit_rigid_horn_irls, roi_grid_pixels, sample_roi_grid
 
     if "obj_coords" not in detections:
         raise ValueError("abc_pose needs the detections' obj_coords: run the model with return_obj_coords=True")
@@ -155,14 +155,14 @@ def abc_pose(frame: Tensor, detections: Dict[str, Tensor]) -> Tuple[Tensor, Tens
     own_mask = torch.arange(count, device=boxes.device)
     probability = sample_roi_grid(detections["masks"], own_mask, boxes, grid).flatten(1)
     weights = probability * (probability >= MASK_THRESHOLD) * (observed[..., 2] > 0)
-    fit = fit_rigid_horn_irls(
-        coords.flatten(2).transpose(1, 2), observed, weights, iterations=IRLS_ITERATIONS, scale=IRLS_SCALE_M, min_points=3
+    estimate = fit_abc_pose(
+        Correspondences(coords.flatten(2).transpose(1, 2), observed, weights),
+        roi_grid_pixels(boxes, grid, points.shape[-2:]),
+        detections["rotations"],
+        detections["translations"],
+        fit=fit_rigid_horn_irls,
     )
-    # the eager source's rule: a fit needs that many distinct pixels, not grid cells
-    fitted = fit.valid & (distinct_pixel_count(roi_grid_pixels(boxes, grid, points.shape[-2:]), weights) >= MIN_FIT_PIXELS)
-    rotations = torch.where(fitted[:, None, None], fit.rotations, detections["rotations"])
-    translations = torch.where(fitted[:, None], fit.translations, detections["translations"])
-    return rotations, translations, ~fitted
+    return estimate.rotations, estimate.translations, estimate.fallback
 
 
 @contextlib.contextmanager

@@ -23,7 +23,7 @@ Convention: poses map object to camera, ``x_cam = R x_obj + t``, metres, OpenCV 
 boxes are in the full-resolution frame's pixels.
 """
 
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -31,6 +31,7 @@ from torch import Tensor
 from ..pose import (
     Correspondences,
     ObservedPoints,
+    RigidFit,
     correspondence_residual,
     cube_rotations,
     depth_residual,
@@ -46,6 +47,7 @@ __all__ = [
     "PoseSource",
     "RTSource",
     "ABCSource",
+    "fit_abc_pose",
     "RefinedSource",
     "AutoSource",
     "POSE_SOURCE_REGISTRY",
@@ -150,13 +152,44 @@ class ABCSource(PoseSource):
     needs_abc = True
 
     def __call__(self, inputs: PoseInputs, estimates: Dict[str, PoseEstimate]) -> PoseEstimate:
-        obj, cam, weights = inputs.correspondences
-        fit = fit_rigid_irls(obj, cam, weights, iterations=IRLS_ITERATIONS, scale=IRLS_SCALE_M, min_points=3)
-        fitted = fit.valid & (distinct_pixel_count(inputs.grid_pixels, weights) >= MIN_FIT_PIXELS)
         rt = estimates["rt"]
-        R = torch.where(fitted[:, None, None], fit.rotations, rt.rotations)
-        t = torch.where(fitted[:, None], fit.translations, rt.translations)
-        return PoseEstimate(R, t, ~fitted)
+        return fit_abc_pose(inputs.correspondences, inputs.grid_pixels, rt.rotations, rt.translations)
+
+
+def fit_abc_pose(
+    correspondences: Correspondences,
+    grid_pixels: Tensor,
+    start_rotations: Tensor,
+    start_translations: Tensor,
+    *,
+    fit: Callable[..., RigidFit] = fit_rigid_irls,
+) -> PoseEstimate:
+    """The ``abc`` source's fit: a robust rigid fit of the correspondences, kept where at least
+    ``MIN_FIT_PIXELS`` distinct pixels carry weight (the starting pose elsewhere, a fallback).
+
+    The one place of the abc fit's rule and constants, for the eager source and the exported
+    graph (:func:`uni6d_tv.export.abc_pose`, which passes ``fit=fit_rigid_horn_irls``).
+
+    Args:
+        correspondences (Correspondences): ``[K, G*G, 3]`` object coordinates and camera points
+            on the RoI grid, and ``[K, G*G]`` weights.
+        grid_pixels (Tensor): ``[K, G*G]`` the pixel of each grid cell
+            (:func:`~uni6d_tv.pose.roi_grid_pixels`).
+        start_rotations (Tensor): ``[K, 3, 3]`` the poses kept where the fit falls back.
+        start_translations (Tensor): ``[K, 3]`` metres.
+        fit (callable): the IRLS fit, :func:`~uni6d_tv.pose.fit_rigid_irls` or its ONNX form
+            :func:`~uni6d_tv.pose.fit_rigid_horn_irls`.
+
+    Returns:
+        PoseEstimate: ``rotations [K, 3, 3]``, ``translations [K, 3]`` and ``fallback [K]``.
+    """
+    obj, cam, weights = correspondences
+    result = fit(obj, cam, weights, iterations=IRLS_ITERATIONS, scale=IRLS_SCALE_M, min_points=3)
+    # a fit needs that many distinct pixels, not grid cells (a small box repeats its pixels)
+    fitted = result.valid & (distinct_pixel_count(grid_pixels, weights) >= MIN_FIT_PIXELS)
+    R = torch.where(fitted[:, None, None], result.rotations, start_rotations)
+    t = torch.where(fitted[:, None], result.translations, start_translations)
+    return PoseEstimate(R, t, ~fitted)
 
 
 class RefinedSource(PoseSource):

@@ -15,7 +15,15 @@ from torch import Tensor
 
 from ..geometry import transform_points
 from .box_points import ObservedPoints, distinct_pixel_count, sample_box_points
-from .icp import _point_to_plane_step, _trimmed, correspondence_residual, depth_residual, nearest_model_points, visible_model_points
+from .icp import (
+    _check_model_points,
+    _point_to_plane_step,
+    _trimmed,
+    correspondence_residual,
+    depth_residual,
+    nearest_model_points,
+    visible_model_points,
+)
 from .rigid_fit import RigidFit, _check_min_points, _check_start_pose
 
 __all__ = ["Correspondences", "refine_on_depth"]
@@ -214,10 +222,7 @@ def refine_on_depth(
         rows hold the starting pose.
     """
     num = boxes.shape[0] if boxes.ndim == 2 else -1
-    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3 or model_points.shape[1] == 0:
-        raise ValueError(f"model_points must be [K={num}, P, 3] with P >= 1, got {tuple(model_points.shape)}")
-    if not torch.isfinite(model_points).all():
-        raise ValueError("model_points holds NaN or inf")
+    _check_model_points(model_points, num)
     _check_start_pose(rotations, translations, num)
     _check_min_points(min_points)
     if not (0 < keep <= 1) or iterations < 0 or coarse_iterations < 0 or coarse_points < 1 or not min_scale > 0:

@@ -69,18 +69,29 @@ def _check_icp_inputs(
     """Shapes, weights and the pose checked; returns the observed points and weights with
     non-finite points weighted 0."""
     num = observed.shape[0]
-    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3 or model_points.shape[1] == 0:
-        raise ValueError(f"model_points must be [K={num}, P, 3] with P >= 1, got {tuple(model_points.shape)}")
+    _check_model_points(model_points, num)
     if observed.ndim != 3 or observed.shape[-1] != 3 or weights.shape != observed.shape[:2]:
         raise ValueError(
             f"observed must be [K, N, 3] with weights [K, N], got {tuple(observed.shape)} and {tuple(weights.shape)}"
         )
-    if not torch.isfinite(model_points).all():
-        raise ValueError("model_points holds NaN or inf")
     _check_weights(weights)
     _check_start_pose(R, t, num, "the pose")
     weights, observed = _finite_rows(weights.to(observed.dtype), observed)
     return observed, weights
+
+
+def _check_model_points(model_points: Tensor, num: int) -> None:
+    if model_points.ndim != 3 or model_points.shape[0] != num or model_points.shape[-1] != 3 or model_points.shape[1] == 0:
+        raise ValueError(f"model_points must be [K={num}, P, 3] with P >= 1, got {tuple(model_points.shape)}")
+    if not torch.isfinite(model_points).all():
+        raise ValueError("model_points holds NaN or inf")
+
+
+def _skew(vector: Tensor) -> Tensor:
+    """``[K, 3, 3]`` the cross-product matrices ``[v]x`` of ``[K, 3]`` vectors."""
+    x, y, z = vector.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack((zero, -z, y, z, zero, -x, -y, x, zero), dim=-1).view(-1, 3, 3)
 
 
 def _check_keep(keep: float) -> None:
@@ -122,10 +133,7 @@ def _point_to_plane_step(
         second = (lam[..., None, None] * (arm[..., :, None] * arm[..., None, :])).sum(dim=1)
         eye = torch.eye(3, dtype=A.dtype, device=A.device)
         rotation_block = second.diagonal(dim1=1, dim2=2).sum(-1)[:, None, None] * eye - second
-        zero = torch.zeros_like(first[:, 0])
-        cross_block = torch.stack(
-            (zero, -first[:, 2], first[:, 1], first[:, 2], zero, -first[:, 0], -first[:, 1], first[:, 0], zero), dim=-1
-        ).view(-1, 3, 3)  # sum lam [arm]x
+        cross_block = _skew(first)  # sum lam [arm]x
         A = A + torch.cat(
             (torch.cat((rotation_block, cross_block), dim=2), torch.cat((cross_block.transpose(1, 2), total[:, None, None] * eye), dim=2)),
             dim=1,
@@ -136,11 +144,7 @@ def _point_to_plane_step(
     damping = 1e-6 * A.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-12)
     x = torch.linalg.solve(A + damping[:, None, None] * torch.eye(6, dtype=A.dtype, device=A.device), b)
     omega, shift = x[:, :3], x[:, 3:]
-    zero = torch.zeros_like(omega[:, 0])
-    skew = torch.stack(
-        (zero, -omega[:, 2], omega[:, 1], omega[:, 2], zero, -omega[:, 0], -omega[:, 1], omega[:, 0], zero), dim=-1
-    ).view(-1, 3, 3)
-    step = torch.linalg.matrix_exp(skew)
+    step = torch.linalg.matrix_exp(_skew(omega))
     R_new = step @ R.to(_FIT_DTYPE)
     t_new = (step @ (t.to(_FIT_DTYPE) - centre)[..., None])[..., 0] + centre + shift
     return R_new.to(dtype), t_new.to(dtype)

@@ -166,19 +166,32 @@ def fit_rigid_irls(
     Returns:
         RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` and ``valid [K]``.
     """
-    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
-    _check_min_points(min_points)
     if iterations < 0 or not scale > 0:
         raise ValueError(f"iterations must be >= 0 and scale > 0 metres, got {iterations} and {scale}")
+    return _irls(obj_points, cam_points, weights, _kabsch, iterations=iterations, scale=scale, min_points=min_points)
+
+
+def _irls(
+    obj_points: Tensor, cam_points: Tensor, weights: Tensor, fit, *, iterations: int, scale: float, min_points: int
+) -> RigidFit:
+    """The Cauchy re-weighting of :func:`fit_rigid_irls`, with ``fit(obj, cam, weights)`` the
+    weighted fit (``[K, 3, 4]``); only operators that ONNX has, so that a trace records it."""
+    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
+    _check_min_points(min_points)
     obj, cam, prior = obj_points.to(_FIT_DTYPE), cam_points.to(_FIT_DTYPE), weights.to(_FIT_DTYPE)
     counted = prior > 0
-    pose = _kabsch(obj, cam, prior)
-    for _ in range(iterations if prior.numel() else 0):
+    count = counted.sum(dim=-1)
+    pose = fit(obj, cam, prior)
+    for _ in range(iterations if prior.shape[-1] else 0):  # a median of no points is an error
         residual = _residuals(pose, obj, cam)
-        spread = torch.where(counted, residual, torch.full_like(residual, float("nan"))).nanmedian(dim=-1).values
-        spread = (1.4826 * torch.nan_to_num(spread, nan=scale)).clamp_min(scale)
-        pose = _kabsch(obj, cam, prior / (1 + (residual / spread[:, None]).square()))
-    return _result(pose, counted.sum(dim=-1) >= min_points, obj_points.dtype)
+        # the lower median of the counted residuals (torch.nanmedian's), by a sort: uncounted
+        # residuals sort last as +inf
+        ordered = torch.where(counted, residual, torch.full_like(residual, float("inf"))).sort(dim=-1).values
+        middle = ((count - 1).clamp_min(0) // 2)[:, None]
+        spread = torch.where(count > 0, ordered.gather(-1, middle)[:, 0], torch.full_like(ordered[:, 0], scale))
+        spread = (1.4826 * spread).clamp_min(scale)
+        pose = fit(obj, cam, prior / (1 + (residual / spread[:, None]).square()))
+    return _result(pose, count >= min_points, obj_points.dtype)
 
 
 def fit_rigid_ransac(
@@ -275,26 +288,15 @@ def fit_rigid_horn_irls(
         RigidFit: ``rotations [K, 3, 3]``, ``translations [K, 3]`` (the dtype of
         ``obj_points``) and ``valid [K]``.
     """
-    obj_points, cam_points, weights = _check_correspondences(obj_points, cam_points, weights)
-    _check_min_points(min_points)
     if iterations < 0 or not scale > 0 or squarings < 1:
         raise ValueError(
             f"iterations must be >= 0, scale > 0 metres and squarings >= 1, got {iterations}, {scale} and {squarings}"
         )
-    obj, cam, prior = obj_points.to(_FIT_DTYPE), cam_points.to(_FIT_DTYPE), weights.to(_FIT_DTYPE)
-    counted = prior > 0
-    count = counted.sum(dim=-1)
-    pose = _horn(obj, cam, prior, squarings)
-    for _ in range(iterations):
-        residual = _residuals(pose, obj, cam)
-        # the lower median of the counted residuals (torch.nanmedian's), by a sort: uncounted
-        # residuals sort last as +inf
-        ordered = torch.where(counted, residual, torch.full_like(residual, float("inf"))).sort(dim=-1).values
-        middle = ((count - 1).clamp_min(0) // 2)[:, None]
-        spread = torch.where(count > 0, ordered.gather(-1, middle)[:, 0], torch.full_like(ordered[:, 0], scale))
-        spread = (1.4826 * spread).clamp_min(scale)
-        pose = _horn(obj, cam, prior / (1 + (residual / spread[:, None]).square()), squarings)
-    return _result(pose, count >= min_points, obj_points.dtype)
+
+    def fit(obj: Tensor, cam: Tensor, w: Tensor) -> Tensor:
+        return _horn(obj, cam, w, squarings)
+
+    return _irls(obj_points, cam_points, weights, fit, iterations=iterations, scale=scale, min_points=min_points)
 
 
 def _horn(obj_points: Tensor, cam_points: Tensor, weights: Tensor, squarings: int) -> Tensor:
