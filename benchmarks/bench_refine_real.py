@@ -19,12 +19,16 @@ symmetric objects, on the dataset's evaluation points (``points.xyz``). Printed 
 method: the median error, the share under 1 cm and under 2 mm, milliseconds per detection
 (each frame's detections batched, median over frames), and the share under 1 cm per object.
 
-    python benchmarks/bench_refine_real.py [--every 4] [--trials 2] [--threads 2] [--device cpu]
+    python benchmarks/bench_refine_real.py [--every 4] [--trials 2] [--threads 2] [--device cpu] [--json OUT.json]
+
+With ``--json`` the table's rows (and the shares per object) are also written as data, with
+the command's settings, for ``benchmarks/results/``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import sys
@@ -115,6 +119,7 @@ def main(argv=None) -> None:
     parser.add_argument("--num-points", type=int, default=None, help="refine_on_depth's num_points (default: its own)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON to this file")
     args, device = start_run(parser, argv)
     videos = sorted(p for p in (args.data / "real_video").iterdir() if p.is_dir())
     models_dir = args.data / "models"
@@ -185,14 +190,29 @@ def main(argv=None) -> None:
             print(f"  {start[0]:.0f}° / {100 * start[1]:.0f} cm, {method}: {shares}")
     print("| start | method | median ADD(-S) | < 1 cm | < 2 mm | ms / detection |")
     print("| --- | --- | --- | --- | --- | --- |")
+    rows = []
     for start in STARTS:
         for method in METHODS:
             e = np.array(errors[start, method])
+            row = {
+                "start_degrees": start[0], "start_cm": 100 * start[1], "method": method,
+                "median_cm": float(100 * np.median(e)), "under_1cm": float(np.mean(e < 0.01)),
+                "under_2mm": float(np.mean(e < 0.002)), "ms_per_detection": statistics.median(times[start, method]),
+                "under_1cm_per_object": {
+                    names[label]: float(np.mean(np.array(v) < 0.01)) for label, v in sorted(by_object[start, method].items())
+                },
+            }  # fmt: skip
+            rows.append(row)
             print(
-                f"| {start[0]:.0f}° / {100 * start[1]:.0f} cm | {method} | {100 * np.median(e):.2f} cm | "
-                f"{100 * np.mean(e < 0.01):.0f} % | {100 * np.mean(e < 0.002):.0f} % | "
-                f"{statistics.median(times[start, method]):.1f} |"
+                f"| {start[0]:.0f}° / {row['start_cm']:.0f} cm | {method} | {row['median_cm']:.2f} cm | "
+                f"{100 * row['under_1cm']:.0f} % | {100 * row['under_2mm']:.0f} % | {row['ms_per_detection']:.1f} |"
             )
+    if args.json is not None:
+        settings = {"every": args.every, "trials": args.trials, "seed": args.seed, "num_points": args.num_points,
+                    "threads": torch.get_num_threads(), "device": str(device), "frames": frames_used}  # fmt: skip
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"settings": settings, "rows": rows}, indent=1) + "\n")
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":
