@@ -9,8 +9,8 @@ floor of the other rows.
 
 - ``refine_on_depth``: :func:`uni6d_tv.pose.refine_on_depth` (what the model's ``*+icp``
   sources run), on the instance's box and its ground-truth mask as the mask probabilities;
-- ``grid path``: 0.6.0's model path, ICP on the box's 14x14 RoI grid (nearest pixel), normals
-  on that grid, 10 iterations, keep 0.9;
+- ``grid path``: the model's former path (before the refinement on full-resolution depth),
+  ICP on the box's 14x14 RoI grid (nearest pixel), normals on that grid, 10 iterations, keep 0.9;
 - ``naive ICP``: plain trimmed point-to-point ICP of 2000 random masked depth pixels, 30
   iterations, keep 0.9.
 
@@ -83,7 +83,7 @@ def mask_boxes(masks: torch.Tensor) -> torch.Tensor:
 
 
 def grid_path(model, points, mask_probs, boxes, R, t):
-    """0.6.0's model path: ICP on each box's 14x14 RoI grid of the full-resolution points."""
+    """The model's former path: ICP on each box's 14x14 RoI grid of the full-resolution points."""
     grid_size = 14
     index = torch.zeros(boxes.shape[0], dtype=torch.int64)
     grid = sample_roi_grid(points, index, boxes, grid_size)
