@@ -206,3 +206,33 @@ def test_every_pose_source_describes_itself_once_for_the_help_texts():
     for name, source in POSE_SOURCE_REGISTRY.items():
         assert source.description, name
         assert f"{name} ({source.description})" in text
+
+
+def test_the_abc_fit_is_one_rule_for_the_eager_source_and_the_exported_graph():
+    """abc_correspondences weights a cell by its mask probability from the threshold on and by
+    measured depth; fit_abc_pose with the ONNX fit (Horn) gives the eager fit's pose."""
+    from uni6d_tv.models.pose_sources import MASK_THRESHOLD, abc_correspondences, fit_abc_pose
+    from uni6d_tv.pose import fit_rigid_horn_irls
+
+    g = torch.Generator().manual_seed(0)
+    grid = 6
+    coords = 0.03 * torch.randn(2, 3, grid, grid, generator=g, dtype=torch.float64)
+    R_true = quaternion_to_rotation_matrix(torch.randn(2, 4, generator=g, dtype=torch.float64))
+    t_true = torch.tensor([[0.0, 0.0, 0.6], [0.05, -0.02, 0.7]], dtype=torch.float64)
+    cam = (R_true[:, None] @ coords.flatten(2).transpose(1, 2)[..., None])[..., 0] + t_true[:, None]
+    probs = torch.full((2, grid * grid), 0.9, dtype=torch.float64)
+    probs[:, :3] = MASK_THRESHOLD / 2  # background cells
+    cam[:, 3:5, 2] = 0.0  # missing depth
+    pairs = abc_correspondences(coords, cam, probs)
+    assert (pairs.weights[:, :5] == 0).all() and torch.allclose(pairs.weights[:, 5:], torch.tensor(0.9, dtype=torch.float64))
+    pixels = torch.arange(grid * grid).expand(2, -1)
+    start_R, start_t = torch.eye(3, dtype=torch.float64).expand(2, 3, 3), torch.zeros(2, 3, dtype=torch.float64)
+    eager = fit_abc_pose(pairs, pixels, start_R, start_t)
+    graph = fit_abc_pose(pairs, pixels, start_R, start_t, fit=fit_rigid_horn_irls)
+    assert not eager.fallback.any() and not graph.fallback.any()
+    torch.testing.assert_close(eager.rotations, R_true, atol=1e-6, rtol=0)
+    torch.testing.assert_close(graph.rotations, eager.rotations, atol=1e-6, rtol=0)
+    torch.testing.assert_close(graph.translations, eager.translations, atol=1e-6, rtol=0)
+    # too few distinct pixels: the start, marked a fallback
+    few = fit_abc_pose(pairs, torch.zeros_like(pixels), start_R, start_t)
+    assert few.fallback.all() and torch.equal(few.rotations, start_R)

@@ -140,8 +140,8 @@ def abc_pose(frame: Tensor, detections: Dict[str, Tensor]) -> Tuple[Tensor, Tens
         ``fallback [N]`` bool.
     """
     from .frame import FRAME_LAYOUT
-    from .models.pose_sources import MASK_THRESHOLD, fit_abc_pose
-    from .pose import Correspondences, fit_rigid_horn_irls, roi_grid_pixels, sample_roi_grid
+    from .models.pose_sources import abc_correspondences, fit_abc_pose
+    from .pose import fit_rigid_horn_irls, roi_grid_pixels, sample_roi_grid
 
     if "obj_coords" not in detections:
         raise ValueError("abc_pose needs the detections' obj_coords: run the model with return_obj_coords=True")
@@ -154,9 +154,8 @@ def abc_pose(frame: Tensor, detections: Dict[str, Tensor]) -> Tuple[Tensor, Tens
     observed = sample_roi_grid(points[None], first_image, boxes, grid).flatten(2).transpose(1, 2)
     own_mask = torch.arange(count, device=boxes.device)
     probability = sample_roi_grid(detections["masks"], own_mask, boxes, grid).flatten(1)
-    weights = probability * (probability >= MASK_THRESHOLD) * (observed[..., 2] > 0)
     estimate = fit_abc_pose(
-        Correspondences(coords.flatten(2).transpose(1, 2), observed, weights),
+        abc_correspondences(coords, observed, probability),
         roi_grid_pixels(boxes, grid, points.shape[-2:]),
         detections["rotations"],
         detections["translations"],

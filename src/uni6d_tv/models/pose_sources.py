@@ -47,6 +47,7 @@ __all__ = [
     "PoseSource",
     "RTSource",
     "ABCSource",
+    "abc_correspondences",
     "fit_abc_pose",
     "RefinedSource",
     "AutoSource",
@@ -154,6 +155,26 @@ class ABCSource(PoseSource):
     def __call__(self, inputs: PoseInputs, estimates: Dict[str, PoseEstimate]) -> PoseEstimate:
         rt = estimates["rt"]
         return fit_abc_pose(inputs.correspondences, inputs.grid_pixels, rt.rotations, rt.translations)
+
+
+def abc_correspondences(obj_coords: Tensor, grid_points: Tensor, grid_probs: Tensor) -> Correspondences:
+    """The abc head's object coordinates paired with the frame's camera points on the same grid,
+    weighted by the mask probability where it reaches ``MASK_THRESHOLD`` and by measured depth.
+
+    The one place of that rule, for the RoI heads and the exported graph
+    (:func:`uni6d_tv.export.abc_pose`).
+
+    Args:
+        obj_coords (Tensor): ``[K, 3, G, G]`` the abc head's object coordinates (metres).
+        grid_points (Tensor): ``[K, G*G, 3]`` the camera points at the grid's cells, rows first
+            (:func:`~uni6d_tv.pose.sample_roi_grid`); depth 0 where missing.
+        grid_probs (Tensor): ``[K, G*G]`` the pasted mask probabilities at those cells.
+
+    Returns:
+        Correspondences: ``obj_points`` and ``cam_points`` ``[K, G*G, 3]``, ``weights [K, G*G]``.
+    """
+    weights = grid_probs * (grid_probs >= MASK_THRESHOLD) * (grid_points[..., 2] > 0)
+    return Correspondences(obj_coords.flatten(2).transpose(1, 2), grid_points, weights)
 
 
 def fit_abc_pose(
