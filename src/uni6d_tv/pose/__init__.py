@@ -13,6 +13,11 @@ the frame's depth inside each detection's mask at full resolution (:func:`sample
 points given directly; :func:`depth_residual` and :func:`correspondence_residual` score how
 well a pose explains them.
 
+The modules, by role: :mod:`.rigid_fit` (the fits from correspondences), :mod:`.roi_grid`
+(the RoI grid's camera points), :mod:`.icp` (ICP, the residuals, visibility),
+:mod:`.box_points` (the depth points inside each box at full resolution) and
+:mod:`.depth_refinement` (:func:`refine_on_depth`); every public name is imported from here.
+
 Every function checks its inputs at entry: weights must be finite and non-negative, starting
 rotations proper; a point that is NaN or inf counts as weight 0, so that it costs its own
 row's fit at most, and a row whose fit fails is marked invalid, never the batch. Every
