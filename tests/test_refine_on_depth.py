@@ -147,6 +147,23 @@ def test_a_plane_is_recovered_up_to_its_slide():
     assert abs(float(normal_true @ (fit.translations[0].double() - t_true[0]))) < 0.0005
 
 
+def test_axis_turns_and_free_space_leave_a_cylinder_s_axis_and_centre_exact():
+    # a plain cylinder looks the same turned about its axis: whichever start wins, its axis and
+    # centre must be the true ones
+    R_true = turn((1, 0.3, 0.2), 60)[None]
+    t_true = torch.tensor([[0.01, -0.01, 0.55]], dtype=torch.float64)
+    points, boxes, mask_probs, _ = render_scene([CYLINDER], R_true.numpy(), t_true.numpy())
+    model = surface_points(CYLINDER)[None]
+    R0, t0 = starts(R_true.float(), t_true.float(), 10, 0.02)
+    fit = refine_on_depth(
+        model, points, mask_probs, boxes, torch.zeros(1, dtype=torch.int64), R0, t0, axis_turns=(20.0,), free_space_weight=1.0
+    )
+    assert fit.valid.all()
+    axis, axis_true = fit.rotations[0, :, 2].double(), R_true[0, :, 2]
+    assert math.degrees(math.acos(min(1.0, abs(float(axis @ axis_true))))) < 0.5
+    assert (fit.translations[0].double() - t_true[0]).norm() < 0.001
+
+
 def test_noise_holes_and_an_occluder_inside_the_box_are_tolerated(box_scene):
     R_true, t_true = box_scene[4:]
     # an occluder in front of the first box, inside its box and inside its (predicted) mask
@@ -175,14 +192,15 @@ def test_noise_holes_and_an_occluder_inside_the_box_are_tolerated(box_scene):
     assert (add(model[0], fit.rotations, fit.translations, R_true, t_true) < 0.003).all()
 
 
-def test_batched_results_equal_per_detection_results(box_scene):
+@pytest.mark.parametrize("options", [{}, dict(axis_turns=(20.0,), free_space_weight=1.0)])
+def test_batched_results_equal_per_detection_results(box_scene, options):
     points, boxes, mask_probs, _, R_true, t_true = box_scene
     model = surface_points(BOX).expand(2, -1, -1)
     R0, t0 = starts(R_true, t_true, 10, 0.02)
     index = torch.zeros(2, dtype=torch.int64)
-    batched = refine_on_depth(model, points, mask_probs, boxes, index, R0, t0)
+    batched = refine_on_depth(model, points, mask_probs, boxes, index, R0, t0, **options)
     for one in ([0], [1]):
-        single = refine_on_depth(model[one], points, mask_probs[one], boxes[one], index[one], R0[one], t0[one])
+        single = refine_on_depth(model[one], points, mask_probs[one], boxes[one], index[one], R0[one], t0[one], **options)
         torch.testing.assert_close(single.rotations, batched.rotations[one], atol=1e-5, rtol=0)
         torch.testing.assert_close(single.translations, batched.translations[one], atol=1e-6, rtol=0)
         assert bool(single.valid) == bool(batched.valid[one])
@@ -288,6 +306,8 @@ def test_too_few_pixels_keep_the_start_and_are_not_valid(box_scene):
         (dict(mask_probs="shape"), "mask_probs must be"),
         (dict(image_index="range"), "image_index must lie"),
         (dict(turns="scaled"), "turns"),
+        (dict(axis_turns=(200.0,)), "axis_turns must be angles"),
+        (dict(free_space_weight=-1.0), "free_space_weight must be finite"),
         (dict(model_points="mm"), None),
     ],
 )
@@ -310,6 +330,8 @@ def test_bad_inputs_are_refused_with_a_clear_error(box_scene, change, message):
         args[key] = torch.tensor([0, 3])
     elif how == "scaled":
         options["turns"] = 2 * torch.eye(3)[None]
+    elif key in ("axis_turns", "free_space_weight"):
+        options[key] = how
     elif how == "mm":
         args[key] = args[key] * float("inf")
         message = "model_points holds NaN or inf"

@@ -8,12 +8,12 @@ pixels (torchvision's box convention).
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional, Tuple
+from typing import NamedTuple, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
 
-from ..geometry import transform_points
+from ..geometry import quaternion_to_rotation_matrix, transform_points
 from .box_points import ObservedPoints, distinct_pixel_count, sample_box_points
 from .icp import (
     _check_model_points,
@@ -31,6 +31,9 @@ __all__ = ["Correspondences", "refine_on_depth"]
 
 # the coarse steps start far from the pose: a back face matched there pulls hardest, so they
 # keep only the front layer; the fine steps keep every front point, for the accuracy
+# a model point in free space counts at most this far (metres): a pose's violation is the
+# object's thickness at worst, and beyond it a hole or a mask error would decide alone
+_FREE_SPACE_CAP = 0.02
 _COARSE_VISIBILITY = dict(cells=8, depth_margin=0.15, max_slope=0.0)
 _FINE_VISIBILITY = dict(cells=16, depth_margin=0.05, max_slope=45.0)
 
@@ -126,7 +129,78 @@ def _recentred(model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Ten
     return torch.where(has_points, t + observed_centre - model_centre, t)
 
 
-def _start_score(model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor, keep: float, correspondences, weight: float) -> Tensor:
+def _pinhole(camera_points: Tensor) -> Tensor:
+    """``[B, 4]`` ``(fx, fy, cx, cy)`` of each frame, from its own camera points.
+
+    A measured pixel ``(u, v)`` has ``u = fx x/d + cx`` and ``v = fy y/d + cy`` (the camera
+    points are its back-projection), so a line fit along each axis gives them; every 4th pixel
+    each way is plenty for a fit of two numbers.
+    """
+    step = 4
+    sub = camera_points[:, :, ::step, ::step].to(torch.float64)
+    depth = sub[:, 2]
+    measured = (depth > 0).to(sub.dtype)
+    rows = step * torch.arange(sub.shape[-2], dtype=sub.dtype, device=sub.device)[:, None].expand_as(depth[0])
+    cols = step * torch.arange(sub.shape[-1], dtype=sub.dtype, device=sub.device)[None, :].expand_as(depth[0])
+    count = measured.sum(dim=(1, 2)).clamp_min(1)
+
+    def line(ray: Tensor, pixel: Tensor) -> Tuple[Tensor, Tensor]:
+        ray_mean = (ray * measured).sum(dim=(1, 2)) / count
+        pixel_mean = (pixel * measured).sum(dim=(1, 2)) / count
+        centred = (ray - ray_mean[:, None, None]) * measured
+        slope = (centred * (pixel - pixel_mean[:, None, None])).sum(dim=(1, 2)) / centred.square().sum(dim=(1, 2))
+        return slope, pixel_mean - slope * ray_mean
+
+    safe = depth.clamp_min(1e-9)
+    fx, cx = line(sub[:, 0] / safe, cols)
+    fy, cy = line(sub[:, 1] / safe, rows)
+    return torch.stack((fx, fy, cx, cy), dim=-1)
+
+
+def _free_space_violation(
+    model_points: Tensor, R: Tensor, t: Tensor, camera_points: Tensor, image_index: Tensor, *, margin: float
+) -> Tensor:
+    """``[K]`` how far the frame's depth lies behind the model points the camera would see under
+    the pose, mean over those that project onto measured pixels, each clamped to
+    ``[0, _FREE_SPACE_CAP]`` beyond ``margin`` (the depth noise).
+
+    Each such metre is space the camera saw through where the pose puts the object. An
+    occluder in front of the object costs nothing, so the term tells look-alike poses apart
+    (a turned mug whose handle would stand in front of the background) without punishing
+    occlusion, unlike a residual from the model to the observed points.
+    """
+    placed = transform_points(R, t, model_points)
+    visible = visible_model_points(model_points, R, t, **_FINE_VISIBILITY)
+    fx, fy, cx, cy = (x[image_index, None] for x in _pinhole(camera_points).to(placed.dtype).unbind(-1))
+    depth = placed[..., 2]
+    safe = depth.clamp_min(1e-6)
+    col = (fx * placed[..., 0] / safe + cx).round()
+    row = (fy * placed[..., 1] / safe + cy).round()
+    height, width = camera_points.shape[-2:]
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height) & (depth > 0) & visible
+    pixel = (row.clamp(0, height - 1) * width + col.clamp(0, width - 1)).long()
+    seen = camera_points[:, 2].flatten(1)[image_index[:, None], pixel].to(depth.dtype)
+    counted = (inside & (seen > 0)).to(depth.dtype)
+    behind = (seen - depth - margin).clamp(0, _FREE_SPACE_CAP) * counted
+    return torch.nan_to_num(behind.sum(dim=1) / counted.sum(dim=1).clamp_min(1))
+
+
+def _axis_turns(model_points: Tensor, degrees: Sequence[float]) -> Tensor:
+    """``[K, 6 * len(degrees), 3, 3]`` object-frame turns by ``+-degrees`` about each principal
+    axis of each detection's model points: a near-symmetric object (a bottle, a mug whose
+    handle is out of view, a box seen along a face) leaves a turn about one of them nearly
+    free, a local minimum of every depth-only objective."""
+    centred = (model_points - model_points.mean(dim=1, keepdim=True)).to(torch.float64)
+    axes = torch.linalg.eigh(centred.transpose(1, 2) @ centred).eigenvectors.transpose(1, 2)  # [K, 3, 3], rows
+    angles = [sign * math.radians(d) for d in degrees for sign in (1.0, -1.0)]
+    half = torch.tensor(angles, dtype=torch.float64, device=axes.device)[None, None, :, None] / 2  # [1, 1, A, 1]
+    quaternions = torch.cat((half.cos().expand(*axes.shape[:2], -1, 1), half.sin() * axes[:, :, None, :]), dim=-1)
+    return quaternion_to_rotation_matrix(quaternions.flatten(1, 2)).to(model_points.dtype)
+
+
+def _start_score(
+    model_points: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor, keep: float, correspondences, weight: float
+) -> Tensor:
     """:func:`depth_residual` against the visible model points, plus ``weight`` times
     :func:`correspondence_residual` when correspondences are given."""
     score = depth_residual(model_points, observed.points, observed.weights, R, t, keep=keep, visible=True)
@@ -147,6 +221,9 @@ def refine_on_depth(
     num_points: int = 1024,
     mask_threshold: float = 0.5,
     turns: Optional[Tensor] = None,
+    axis_turns: Sequence[float] = (),
+    axis_turn_margin: float = 0.1,
+    free_space_weight: float = 0.0,
     correspondences: Optional[Correspondences] = None,
     correspondence_weight: float = 0.0,
     recentre: bool = True,
@@ -169,13 +246,19 @@ def refine_on_depth(
        silhouettes) are dropped.
     2. **Starts**: the given pose, or with ``turns`` the given pose turned by each of them in
        the object frame (``R T_h``, the model's centroid kept where the given pose put it);
-       with ``recentre`` each start's translation first moves the visible model points'
+       with ``axis_turns`` also turned by each of those angles both ways about each principal
+       axis of the model points (a near-symmetric object's free turn); with ``recentre`` each start's translation first moves the visible model points'
        centroid onto the observed points' (a coarse global step that takes out most of a
        translation error).
     3. **Coarse**: ``coarse_iterations`` ICP steps from every start on ``coarse_points`` model
        points and a quarter of the observed points; the start whose result leaves the
-       smallest residual (the visible model's trimmed depth residual, plus
-       ``correspondence_weight`` times the residual of ``correspondences``) is kept.
+       smallest score is kept: the visible model's trimmed depth residual, plus
+       ``correspondence_weight`` times the residual of ``correspondences``, plus
+       ``free_space_weight`` times how far the observed depth lies behind the visible model
+       (space the camera saw through, where the pose puts the object; occluders in front cost
+       nothing). A start from ``axis_turns`` must score ``axis_turn_margin`` (a fraction of the
+       best given start's score, at least ``min_scale``) better: about a true symmetry axis
+       only the given pose knows the turn.
     4. **Fine**: ICP on every model point and observed point until a step moves the pose less
        than ``tolerance``, at most ``iterations`` steps; each detection stops on its own.
 
@@ -201,6 +284,13 @@ def refine_on_depth(
         mask_threshold (float): mask probability below which a pixel does not count.
         turns (Tensor, optional): ``[H, 3, 3]`` object-frame rotations to start from (e.g.
             :func:`cube_rotations`); default the given pose alone.
+        axis_turns (sequence of float): degrees in ``(0, 180)``; each adds six starts, turned
+            both ways about each principal axis of each detection's model points (e.g.
+            ``(20.0,)`` for starts that far off). Default none.
+        axis_turn_margin (float): ``>= 0``, the handicap of those starts, a fraction of the
+            best given start's score.
+        free_space_weight (float): ``>= 0``, the weight of the free-space term in the choice
+            among starts (metres per metre; 0, the default, leaves it out).
         correspondences (Correspondences, optional): for the choice among starts.
         correspondence_weight (float): their residual's weight in that choice, ``>= 0``.
         recentre (bool): the coarse translation step of 2.
@@ -230,8 +320,12 @@ def refine_on_depth(
             f"keep must be in (0, 1], iterations and coarse_iterations >= 0, coarse_points >= 1 and min_scale > 0, "
             f"got {keep}, {iterations}, {coarse_iterations}, {coarse_points} and {min_scale}"
         )
-    if not (math.isfinite(correspondence_weight) and correspondence_weight >= 0):
-        raise ValueError(f"correspondence_weight must be finite and >= 0, got {correspondence_weight}")
+    for name, value in (("correspondence_weight", correspondence_weight), ("free_space_weight", free_space_weight),
+                        ("axis_turn_margin", axis_turn_margin)):  # fmt: skip
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} must be finite and >= 0, got {value}")
+    if not all(isinstance(a, (int, float)) and math.isfinite(a) and 0 < a < 180 for a in axis_turns):
+        raise ValueError(f"axis_turns must be angles in (0, 180) degrees, got {axis_turns!r}")
     if turns is not None:
         if turns.ndim != 3 or turns.shape[1:] != (3, 3) or turns.shape[0] == 0:
             raise ValueError(f"turns must be [H, 3, 3] rotations, got shape {tuple(turns.shape)}")
@@ -255,15 +349,19 @@ def refine_on_depth(
     R, t = rotations.to(work), translations.to(work)
     if turns is None:
         turns = torch.eye(3, dtype=R.dtype, device=R.device)[None]
+    given_turns = turns.shape[0]
+    turns = turns.to(R)[None].expand(num, -1, -1, -1)
+    if axis_turns:
+        turns = torch.cat((turns, _axis_turns(model, axis_turns)), dim=1)
+    starts = turns.shape[1]
     centroid = model.mean(dim=1)
     placed_centroid = (R @ centroid[..., None])[..., 0] + t
-    R = (R[:, None] @ turns.to(R)[None]).flatten(0, 1)  # [K*H, 3, 3], detection-major
-    t = placed_centroid.repeat_interleave(turns.shape[0], 0) - (R @ centroid.repeat_interleave(turns.shape[0], 0)[..., None])[..., 0]
+    R = (R[:, None] @ turns).flatten(0, 1)  # [K*H, 3, 3], detection-major
+    t = placed_centroid.repeat_interleave(starts, 0) - (R @ centroid.repeat_interleave(starts, 0)[..., None])[..., 0]
     observed = _compact(observed)
     if recentre:
         # each start twice: as it is, and moved onto the observed points, for occlusion and a
         # truncated view shift the observed centroid and only the residual can tell which is right
-        starts = turns.shape[0]
         model_h = model.repeat_interleave(starts, 0)
         observed_h = ObservedPoints(*(x.repeat_interleave(starts, 0) for x in observed))
         moved = _recentred(model_h, observed_h, R, t)
@@ -288,8 +386,20 @@ def refine_on_depth(
             starts_model, starts_observed, R, t, keep,
             None if correspondences is None else Correspondences(*(each(x.to(work)) for x in correspondences)),
             correspondence_weight,
-        ).view(num, hypotheses)  # fmt: skip
+        )  # fmt: skip
+        if free_space_weight > 0:
+            scores = scores + free_space_weight * _free_space_violation(
+                starts_model, R, t, camera_points, each(image_index), margin=min_scale
+            )
+        scores = scores.view(num, hypotheses)
         scores = torch.where(failed.view(num, hypotheses), torch.full_like(scores, float("inf")), scores)
+        if axis_turns:
+            # a start turned about a principal axis must explain the depth clearly better than
+            # the given ones: about a true symmetry axis the depth cannot tell them apart, and the
+            # given pose is then the only evidence of the turn (scores below the depth noise
+            # tell nothing apart, hence the floor)
+            given = given_turns * hypotheses // starts
+            scores[:, given:] += axis_turn_margin * scores[:, :given].amin(dim=1, keepdim=True).clamp_min(min_scale)
         best = scores.argmin(dim=1) + hypotheses * torch.arange(num, device=R.device)
         R, t, failed = R[best], t[best], failed[best]
     R, t, fine_failed = _robust_icp(
