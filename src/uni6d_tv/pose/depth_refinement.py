@@ -174,8 +174,9 @@ def _free_space_violation(
     fx, fy, cx, cy = (x[image_index, None] for x in _pinhole(camera_points).to(placed.dtype).unbind(-1))
     depth = placed[..., 2]
     safe = depth.clamp_min(1e-6)
-    col = (fx * placed[..., 0] / safe + cx).round()
-    row = (fy * placed[..., 1] / safe + cy).round()
+    # a frame without enough measured pixels has no intrinsics (NaN): nothing inside, no term
+    col = torch.nan_to_num((fx * placed[..., 0] / safe + cx).round(), nan=-1.0)
+    row = torch.nan_to_num((fy * placed[..., 1] / safe + cy).round(), nan=-1.0)
     height, width = camera_points.shape[-2:]
     inside = (col >= 0) & (col < width) & (row >= 0) & (row < height) & (depth > 0) & visible
     pixel = (row.clamp(0, height - 1) * width + col.clamp(0, width - 1)).long()
@@ -247,7 +248,8 @@ def refine_on_depth(
     2. **Starts**: the given pose, or with ``turns`` the given pose turned by each of them in
        the object frame (``R T_h``, the model's centroid kept where the given pose put it);
        with ``axis_turns`` also turned by each of those angles both ways about each principal
-       axis of the model points (a near-symmetric object's free turn); with ``recentre`` each start's translation first moves the visible model points'
+       axis of the model points (a near-symmetric object's free turn); with ``recentre`` each
+       start's translation first moves the visible model points'
        centroid onto the observed points' (a coarse global step that takes out most of a
        translation error).
     3. **Coarse**: ``coarse_iterations`` ICP steps from every start on ``coarse_points`` model
