@@ -9,8 +9,11 @@ floor of the other rows.
 
 - ``refine_on_depth``: :func:`uni6d_tv.pose.refine_on_depth` (what the model's ``*+icp``
   sources run), on the instance's box and its ground-truth mask as the mask probabilities;
-- ``grid path``: 0.6.0's model path, ICP on the box's 14x14 RoI grid (nearest pixel), normals
-  on that grid, 10 iterations, keep 0.9;
+- ``+ axis turns``: the same with ``axis_turns=(20.0,)`` and ``free_space_weight=1.0``
+  (starts turned 20° both ways about each principal axis of the model points, chosen by a
+  score that also counts the space the camera saw through where the pose puts the object);
+- ``grid path``: the model's former path (before the refinement on full-resolution depth),
+  ICP on the box's 14x14 RoI grid (nearest pixel), normals on that grid, 10 iterations, keep 0.9;
 - ``naive ICP``: plain trimmed point-to-point ICP of 2000 random masked depth pixels, 30
   iterations, keep 0.9.
 
@@ -19,12 +22,16 @@ symmetric objects, on the dataset's evaluation points (``points.xyz``). Printed 
 method: the median error, the share under 1 cm and under 2 mm, milliseconds per detection
 (each frame's detections batched, median over frames), and the share under 1 cm per object.
 
-    python benchmarks/bench_refine_real.py [--every 4] [--trials 2] [--threads 2] [--device cpu]
+    python benchmarks/bench_refine_real.py [--every 4] [--trials 2] [--threads 2] [--device cpu] [--json OUT.json]
+
+With ``--json`` the table's rows (and the shares per object) are also written as data, with
+the command's settings, for ``benchmarks/results/``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import sys
@@ -47,7 +54,10 @@ from uni6d_tv.pose import icp, refine_on_depth, sample_roi_grid  # noqa: E402
 
 SHARED_YCBV = REPO_ROOT.parent / "shared" / "data" / "ycbv"
 STARTS = ((0.0, 0.0), (10.0, 0.02), (20.0, 0.05))
-METHODS = ("refine_on_depth", "grid path", "naive ICP")
+METHODS = ("refine_on_depth", "+ axis turns", "grid path", "naive ICP")
+# the multi-start of "+ axis turns": starts turned 20 degrees both ways about each principal axis,
+# chosen with the free-space term
+AXIS_TURNS = dict(axis_turns=(20.0,), free_space_weight=1.0)
 
 
 def axis_angle(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -79,7 +89,7 @@ def mask_boxes(masks: torch.Tensor) -> torch.Tensor:
 
 
 def grid_path(model, points, mask_probs, boxes, R, t):
-    """0.6.0's model path: ICP on each box's 14x14 RoI grid of the full-resolution points."""
+    """The model's former path: ICP on each box's 14x14 RoI grid of the full-resolution points."""
     grid_size = 14
     index = torch.zeros(boxes.shape[0], dtype=torch.int64)
     grid = sample_roi_grid(points, index, boxes, grid_size)
@@ -115,6 +125,7 @@ def main(argv=None) -> None:
     parser.add_argument("--num-points", type=int, default=None, help="refine_on_depth's num_points (default: its own)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--json", type=Path, default=None, help="also write the rows as JSON to this file")
     args, device = start_run(parser, argv)
     videos = sorted(p for p in (args.data / "real_video").iterdir() if p.is_dir())
     models_dir = args.data / "models"
@@ -156,6 +167,11 @@ def main(argv=None) -> None:
                         torch.zeros(len(labels), dtype=torch.int64, device=device), R0.to(device), t0.to(device),
                         **options,
                     ),
+                    "+ axis turns": lambda: refine_on_depth(
+                        model.to(device), points.to(device), mask_probs.to(device), boxes.to(device),
+                        torch.zeros(len(labels), dtype=torch.int64, device=device), R0.to(device), t0.to(device),
+                        **options, **AXIS_TURNS,
+                    ),
                     "grid path": lambda: grid_path(model, points, mask_probs, boxes, R0, t0),
                     "naive ICP": lambda: naive_icp(model, points, masks, R0, t0, pixel_generator),
                 }
@@ -185,14 +201,29 @@ def main(argv=None) -> None:
             print(f"  {start[0]:.0f}° / {100 * start[1]:.0f} cm, {method}: {shares}")
     print("| start | method | median ADD(-S) | < 1 cm | < 2 mm | ms / detection |")
     print("| --- | --- | --- | --- | --- | --- |")
+    rows = []
     for start in STARTS:
         for method in METHODS:
             e = np.array(errors[start, method])
+            row = {
+                "start_degrees": start[0], "start_cm": 100 * start[1], "method": method,
+                "median_cm": float(100 * np.median(e)), "under_1cm": float(np.mean(e < 0.01)),
+                "under_2mm": float(np.mean(e < 0.002)), "ms_per_detection": statistics.median(times[start, method]),
+                "under_1cm_per_object": {
+                    names[label]: float(np.mean(np.array(v) < 0.01)) for label, v in sorted(by_object[start, method].items())
+                },
+            }  # fmt: skip
+            rows.append(row)
             print(
-                f"| {start[0]:.0f}° / {100 * start[1]:.0f} cm | {method} | {100 * np.median(e):.2f} cm | "
-                f"{100 * np.mean(e < 0.01):.0f} % | {100 * np.mean(e < 0.002):.0f} % | "
-                f"{statistics.median(times[start, method]):.1f} |"
+                f"| {start[0]:.0f}° / {row['start_cm']:.0f} cm | {method} | {row['median_cm']:.2f} cm | "
+                f"{100 * row['under_1cm']:.0f} % | {100 * row['under_2mm']:.0f} % | {row['ms_per_detection']:.1f} |"
             )
+    if args.json is not None:
+        settings = {"every": args.every, "trials": args.trials, "seed": args.seed, "num_points": args.num_points,
+                    "threads": torch.get_num_threads(), "device": str(device), "frames": frames_used}  # fmt: skip
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"settings": settings, "rows": rows}, indent=1) + "\n")
+        print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":
