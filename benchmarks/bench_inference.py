@@ -100,6 +100,10 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--min-size", type=int, default=None, help="model min_size (default: the image height, no resize)")
     parser.add_argument("--max-size", type=int, default=None, help="model max_size (default: the image's longer side)")
     parser.add_argument("--channels", default="all", help="Uni6D channel spec (default all)")
+    parser.add_argument("--rpn-nms-thresh", type=float, default=1.0,
+                        help="both RPNs' NMS IoU threshold (default 1.0: no proposal suppressed, so both box heads "
+                        "run on post_nms_top_n proposals, as trained RPNs give; torchvision's 0.7 lets random "
+                        "weights keep different counts)")
     parser.add_argument("--arch", choices=("resnet50", "resnet18"), default="resnet50")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--channels-last", action="store_true", help="channels_last weights")
@@ -124,6 +128,7 @@ def build_models(args, device, object_points=None):
         box_score_thresh=_SCORE_THRESH,
         box_detections_per_img=args.detections,
         num_classes=args.num_classes,
+        rpn_nms_thresh=args.rpn_nms_thresh,
     )
     points = {} if object_points is None else dict(object_points=object_points, num_model_points=object_points.shape[1])
     if args.arch == "resnet18":
@@ -181,6 +186,11 @@ def main(argv=None) -> None:
     autocast = torch.autocast(device_type=device.type, enabled=args.amp)  # the device's dtype: float16 / bfloat16
     timed_input = _TimedNetworkInput(device)
     counts = {}
+    proposals = {}
+    for name, model in models.items():
+        model.rpn.register_forward_hook(
+            lambda module, inputs, output, name=name: proposals.setdefault(name, set()).update(len(b) for b in output[0])
+        )
 
     def run_stock():
         started = time.process_time()
@@ -243,6 +253,9 @@ def main(argv=None) -> None:
     print(f"detections per image: stock {kept['stock']}, uni6d {kept['uni6d']} (detections_per_img={args.detections})")
     if len(set(kept.values())) != 1:
         raise RuntimeError(f"the models kept different numbers of detections ({kept}); the ratio would be unfair")
+    print(f"RPN proposals per image: stock {sorted(proposals['stock'])}, uni6d {sorted(proposals['uni6d'])} "
+          f"(rpn_nms_thresh={args.rpn_nms_thresh})"
+          + ("" if proposals["stock"] == proposals["uni6d"] else ": unequal, so the box heads do unequal work"))
 
     stock_ms, uni6d_ms = median_ms(times["stock"]), median_ms(times["uni6d"])
     encode_ms = median_ms(times["uni6d/encode_rgbd"])

@@ -70,75 +70,84 @@ def _module(model: nn.Module, path: str):
         return None
 
 
+class _Stage:
+    """A ``record_function`` range that also adds the process CPU time it took to ``cpu_ms[label]``."""
+
+    def __init__(self, label: str, cpu_ms: Dict[str, float]):
+        self.label, self.cpu_ms = label, cpu_ms
+        self.range = record_function(label)
+
+    def __enter__(self):
+        self.range.__enter__()
+        self.started = time.process_time()
+        return self
+
+    def __exit__(self, *exc):
+        self.cpu_ms[self.label] = self.cpu_ms.get(self.label, 0.0) + 1e3 * (time.process_time() - self.started)
+        self.range.__exit__(*exc)
+
+
 class _Stages:
-    """Opens a ``record_function`` range around each stage of one model while active."""
+    """While active, runs each stage of one model inside a :class:`_Stage`; ``cpu_ms`` collects their CPU times."""
 
     def __init__(self, model: nn.Module):
         self.model = model
-        self.handles: List = []
-        self.open: Dict[int, List] = defaultdict(list)
+        self.undo: List[Callable[[], None]] = []
+        self.open: Dict[int, List[_Stage]] = defaultdict(list)
+        self.cpu_ms: Dict[str, float] = {}
+
+    def stage(self, label: str) -> _Stage:
+        return _Stage(label, self.cpu_ms)
 
     def _hooks(self, label: str) -> Tuple[Callable, Callable]:
         def enter(module, args):
-            context = record_function(label)
-            context.__enter__()
-            self.open[id(module)].append(context)
+            self.open[id(module)].append(self.stage(label).__enter__())
 
         def leave(module, args, output):
             self.open[id(module)].pop().__exit__(None, None, None)
 
         return enter, leave
 
+    def _wrap(self, owner, name: str, label: str) -> None:
+        original = getattr(owner, name)
+
+        def staged(*args, **kwargs):
+            with self.stage(label):
+                return original(*args, **kwargs)
+
+        setattr(owner, name, staged)
+        self.undo.append(lambda: setattr(owner, name, original))
+
     def __enter__(self):
         for label, path in _MODULE_STAGES:
             module = _module(self.model, path)
             if module is not None:
                 enter, leave = self._hooks(label)
-                self.handles += [module.register_forward_pre_hook(enter), module.register_forward_hook(leave)]
-        transform = self.model.transform
-        postprocess = transform.postprocess
-
-        def timed_postprocess(*args, **kwargs):
-            with record_function(_POSTPROCESS):
-                return postprocess(*args, **kwargs)
-
-        transform.postprocess = timed_postprocess
-        self.handles.append(_Restore(lambda: delattr(transform, "postprocess")))
-        original = uni6d_transform.network_input
-
-        def timed_network_input(frames, config):
-            with record_function(_NETWORK_INPUT):
-                return original(frames, config)
-
-        uni6d_transform.network_input = timed_network_input
-        self.handles.append(_Restore(lambda: setattr(uni6d_transform, "network_input", original)))
+                self.undo += [module.register_forward_pre_hook(enter).remove, module.register_forward_hook(leave).remove]
+        self._wrap(self.model.transform, "postprocess", _POSTPROCESS)
+        self._wrap(uni6d_transform, "network_input", _NETWORK_INPUT)
         return self
 
     def __exit__(self, *exc):
-        for handle in reversed(self.handles):
-            handle.remove()
-        self.handles = []
+        for undo in reversed(self.undo):
+            undo()
+        self.undo = []
 
 
-class _Restore:
-    def __init__(self, undo: Callable[[], None]):
-        self.remove = undo
-
-
-def _profile_once(run: Callable[[], None]) -> Tuple[Dict[str, Tuple[float, int]], Dict[Tuple[str, str], float]]:
-    """One profiled call: ``{stage: (ms, calls)}`` and ``{(op, input shapes): self ms}``."""
+def _profile_once(run: Callable[[_Stages], None], stages: _Stages) -> Tuple[Dict[str, Tuple[float, float, int]], Dict[Tuple[str, str], float]]:
+    """One profiled call: ``{stage: (wall ms, CPU ms, calls)}`` and ``{(op, input shapes): self ms}``."""
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
-        with record_function(_TOTAL):
-            run()
-    stages = {}
+        with stages.stage(_TOTAL):
+            run(stages)
+    result = {}
     for event in prof.key_averages():
         if event.key in _ORDER:
-            stages[event.key] = (event.cpu_time_total / 1e3, event.count)
+            result[event.key] = (event.cpu_time_total / 1e3, stages.cpu_ms[event.key], event.count)
     ops = {}
     for event in prof.key_averages(group_by_input_shape=True):
         if event.key.startswith("aten::") and event.self_cpu_time_total > 0:
             ops[(event.key, str(event.input_shapes))] = event.self_cpu_time_total / 1e3
-    return stages, ops
+    return result, ops
 
 
 def main(argv=None) -> Dict:
@@ -157,55 +166,60 @@ def main(argv=None) -> Dict:
     rgb, depth, K = test_image(width, height)
     rgb_host, depth_host = torch.from_numpy(rgb), torch.from_numpy(depth)
 
-    def run_stock():
+    def run_stock(stages: _Stages):
         with torch.inference_mode():
-            with record_function(_INPUT):
+            with stages.stage(_INPUT):
                 image = rgb_host.permute(2, 0, 1).float().div_(255.0)
             models["stock"]([image])
 
-    def run_uni6d():
+    def run_uni6d(stages: _Stages):
         with torch.inference_mode():
-            with record_function(_INPUT):
+            with stages.stage(_INPUT):
                 frame = encode_rgbd(rgb_host, depth_host, K)
             models["uni6d"]([frame])
 
     runs = {"stock": run_stock, "uni6d": run_uni6d}
-    for run in runs.values():  # warm-up: conv1's cache, allocator, lazy initialisation
-        run()
+    for name, run in runs.items():  # warm-up: conv1's cache, allocator, lazy initialisation
+        run(_Stages(models[name]))
     stages = {name: defaultdict(list) for name in runs}
     ops = {name: defaultdict(list) for name in runs}
-    cpu_seconds = {name: [] for name in runs}
     for round_index in range(args.rounds):
         for name in list(runs) if round_index % 2 == 0 else list(runs)[::-1]:
-            with _Stages(models[name]):
-                started = time.process_time()
-                round_stages, round_ops = _profile_once(runs[name])
-                cpu_seconds[name].append(time.process_time() - started)
+            with _Stages(models[name]) as model_stages:
+                round_stages, round_ops = _profile_once(runs[name], model_stages)
             for key, value in round_stages.items():
                 stages[name][key].append(value)
             for key, value in round_ops.items():
                 ops[name][key].append(value)
 
     def median_stage(name, key):
+        """(wall ms, CPU ms, calls) of a stage, medians over rounds; Nones where the model has no such stage."""
         values = stages[name].get(key)
         if not values:
-            return None, 0
-        return statistics.median(v[0] for v in values), values[0][1]
+            return None, None, 0
+        return statistics.median(v[0] for v in values), statistics.median(v[1] for v in values), values[0][2]
 
-    print(f"input {width}x{height}, {args.arch}-FPN, K = {args.detections}, Uni6D channels "
-          f"{models['uni6d'].channels.describe()}, {args.rounds} profiled rounds each (medians)")
-    print(f"{'stage':38}{'stock ms':>10}{'Uni6D ms':>10}{'diff ms':>10}{'calls':>7}")
+    print(f"input {width}x{height}, {args.arch}-FPN, K = {args.detections}, rpn_nms_thresh={args.rpn_nms_thresh}, "
+          f"Uni6D channels {models['uni6d'].channels.describe()}, {args.rounds} profiled rounds each (medians); "
+          "wall: the profiler's range, CPU: the process CPU clock over the same range")
+    print(f"{'stage':38}{'stock':>9}{'Uni6D':>9}{'diff':>9} |{'stock':>9}{'Uni6D':>9}{'diff':>9}{'calls':>7}")
+    print(f"{'':38}{'wall ms':>27} |{'CPU ms':>27}")
     rows = []
+    cell = lambda v: f"{v:>9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
+    minus = lambda a, b: a - (b or 0.0) if a is not None else None  # noqa: E731
     for key in _ORDER:
-        (stock_ms, stock_calls), (uni6d_ms, uni6d_calls) = median_stage("stock", key), median_stage("uni6d", key)
-        diff = None if stock_ms is None or uni6d_ms is None else uni6d_ms - stock_ms
+        stock_wall, stock_cpu, stock_calls = median_stage("stock", key)
+        uni6d_wall, uni6d_cpu, uni6d_calls = median_stage("uni6d", key)
+        wall_diff, cpu_diff = minus(uni6d_wall, stock_wall), minus(uni6d_cpu, stock_cpu)
         calls = f"{stock_calls}/{uni6d_calls}"
-        rows.append({"stage": key.strip(), "stock_ms": stock_ms, "uni6d_ms": uni6d_ms, "diff_ms": diff, "calls": calls})
-        cell = lambda v: f"{v:>10.1f}" if v is not None else f"{'-':>10}"  # noqa: E731
-        print(f"{key:38}{cell(stock_ms)}{cell(uni6d_ms)}{cell(diff if diff is not None else uni6d_ms)}{calls:>7}")
-    stock_cpu, uni6d_cpu = (statistics.median(cpu_seconds[n]) for n in runs)
-    print(f"process CPU time a forward (median, profiler on): stock {1e3 * stock_cpu:.1f} ms, "
-          f"Uni6D {1e3 * uni6d_cpu:.1f} ms, ratio {uni6d_cpu / stock_cpu:.3f}")
+        rows.append({"stage": key.strip(), "stock_wall_ms": stock_wall, "uni6d_wall_ms": uni6d_wall,
+                     "diff_wall_ms": wall_diff, "stock_cpu_ms": stock_cpu, "uni6d_cpu_ms": uni6d_cpu,
+                     "diff_cpu_ms": cpu_diff, "calls": calls})  # fmt: skip
+        print(f"{key:38}{cell(stock_wall)}{cell(uni6d_wall)}{cell(wall_diff)} |"
+              f"{cell(stock_cpu)}{cell(uni6d_cpu)}{cell(cpu_diff)}{calls:>7}")
+    total_stock, total_uni6d = median_stage("stock", _TOTAL), median_stage("uni6d", _TOTAL)
+    print(f"ratio Uni6D / stock with the profiler on: wall {total_uni6d[0] / total_stock[0]:.3f}, "
+          f"CPU {total_uni6d[1] / total_stock[1]:.3f}")
 
     median_ops = {name: {k: statistics.median(v) for k, v in ops[name].items()} for name in runs}
     keys = set(median_ops["stock"]) | set(median_ops["uni6d"])
@@ -213,7 +227,7 @@ def main(argv=None) -> Dict:
         ((median_ops["uni6d"].get(k, 0.0) - median_ops["stock"].get(k, 0.0), k) for k in keys),
         key=lambda item: -abs(item[0]),
     )[: args.top_ops]
-    print(f"ops whose self time differs most (op, input shapes; medians):")
+    print("ops whose self time differs most (op, input shapes; medians):")
     print(f"{'op':28}{'stock ms':>10}{'Uni6D ms':>10}{'diff ms':>10}  input shapes")
     top = []
     for diff, (op, shapes) in differences:
@@ -226,9 +240,10 @@ def main(argv=None) -> Dict:
         "command": " ".join(sys.argv),
         "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "settings": {"size": f"{width}x{height}", "arch": args.arch, "detections": args.detections,
+                     "rpn_nms_thresh": args.rpn_nms_thresh,
                      "threads": torch.get_num_threads(), "rounds": args.rounds, "channels": args.channels},
         "load_average": {"start": load_start, "end": load_end},
-        "process_cpu_ms": {"stock": 1e3 * stock_cpu, "uni6d": 1e3 * uni6d_cpu},
+        "ratio_with_profiler": {"wall": total_uni6d[0] / total_stock[0], "cpu": total_uni6d[1] / total_stock[1]},
         "stages": rows,
         "top_ops": top,
     }  # fmt: skip
