@@ -10,8 +10,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import uni6d_tv.frame as frame_module
 from conftest import FEW_PROPOSALS, make_scene
-from uni6d_tv.frame import ChannelConfig, network_input
+from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, network_input
+from uni6d_tv.geometry import sinusoidal_position_encoding
 from uni6d_tv.models import PositionCachedConv2d, uni6d_resnet18_fpn
 from uni6d_tv.models.position_conv import position_channel_indices
 
@@ -258,3 +260,58 @@ def test_state_dict_is_that_of_the_plain_convolution():
             out = model([frame])[0]
         expected = old([frame])[0]
     torch.testing.assert_close(out["boxes"], expected["boxes"], rtol=1e-4, atol=1e-4)
+
+
+def _straightforward_pe(frames):
+    """The PE channels computed on every pixel, as without the broadcast fast path."""
+    u, v = frames[..., FRAME_LAYOUT.uv, :, :].unbind(-3)
+    return sinusoidal_position_encoding(u, v, CHANNELS.pe_dim)
+
+
+def _pe_channels(frames):
+    names = CHANNELS.names
+    first = names.index("pe_u_sin0")
+    return network_input(frames, CHANNELS)[..., first : first + CHANNELS.pe_dim, :, :]
+
+
+@pytest.mark.parametrize("change", ["none", "flip", "crop", "batch", "transposed", "one_pixel_moved"])
+def test_network_input_pe_equals_the_per_pixel_encoding(change, monkeypatch):
+    """The PE of a frame whose u is constant down each column and v along each row is encoded on one
+    row and column and broadcast; any other frame per pixel; both equal the per-pixel encoding."""
+    frame = _frame(0, height=40, width=56).as_subclass(torch.Tensor)
+    if change == "flip":
+        frame = frame.flip(-1)
+    elif change == "crop":
+        frame = frame[:, 5:, 7:]
+    elif change == "batch":
+        frame = torch.stack([frame, frame.flip(-2)])
+    elif change == "transposed":  # u now varies down the columns: no broadcast applies
+        frame = frame.transpose(-1, -2).contiguous()
+    elif change == "one_pixel_moved":
+        frame = frame.clone()
+        frame[FRAME_LAYOUT.uv.start, 3, 4] += 0.5
+    encoded_shapes = []
+    original = frame_module.sinusoidal_position_encoding
+
+    def recording(u, v, dim):
+        encoded_shapes.append(tuple(u.shape[-2:]))
+        return original(u, v, dim)
+
+    monkeypatch.setattr(frame_module, "sinusoidal_position_encoding", recording)
+    pe = _pe_channels(frame)
+    torch.testing.assert_close(pe, _straightforward_pe(frame), rtol=1e-5, atol=1e-5)
+    height, width = frame.shape[-2:]
+    if change in ("transposed", "one_pixel_moved"):
+        assert encoded_shapes == [(height, width)]
+    else:
+        assert encoded_shapes == [(1, width), (height, 1)]
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning", "ignore::torch.jit.TracerWarning")
+def test_network_input_pe_while_tracing_is_per_pixel():
+    """A trace records the per-pixel encoding, so the graph is right for any frame, also a warped one."""
+    frame = _frame(0).as_subclass(torch.Tensor)
+    traced = torch.jit.trace(_pe_channels, (frame,), check_trace=False)
+    sheared = frame.clone()
+    sheared[FRAME_LAYOUT.uv.start] += 0.5 * torch.arange(frame.shape[1])[:, None]  # u now changes down a column
+    torch.testing.assert_close(traced(sheared), _straightforward_pe(sheared), rtol=1e-5, atol=1e-5)

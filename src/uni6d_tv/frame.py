@@ -262,8 +262,24 @@ def _pe_names(config: ChannelConfig) -> Tuple[str, ...]:
     )
 
 
+def _constant_along(values: Tensor, dim: int) -> bool:
+    """Whether ``values`` is the same along ``dim`` (exactly), e.g. a frame's u down each column."""
+    return torch.equal(values, values.narrow(dim, 0, 1).expand_as(values))
+
+
 def _pe(frames: Tensor, config: ChannelConfig) -> Tensor:
     u, v = frames[..., FRAME_LAYOUT.uv, :, :].unbind(-3)
+    eager = not (torch.jit.is_tracing() or torch.jit.is_scripting() or torch.compiler.is_compiling())
+    if eager and _constant_along(u, -2) and _constant_along(v, -1):
+        # a frame that was not rotated or warped has u the same down each column and v along
+        # each row, so the encoding of one row of u and one column of v, broadcast, is the same
+        # values for a fraction of the sin / cos evaluations (a traced graph keeps the full one)
+        half = config.pe_dim // 2
+        u_row, v_column = u.narrow(-2, 0, 1), v.narrow(-1, 0, 1)
+        pe_u = sinusoidal_position_encoding(u_row, u_row, config.pe_dim)[..., :half, :, :]
+        pe_v = sinusoidal_position_encoding(v_column, v_column, config.pe_dim)[..., half:, :, :]
+        shape = (*u.shape[:-2], half, *u.shape[-2:])
+        return torch.cat((pe_u.expand(shape), pe_v.expand(shape)), dim=-3)
     return sinusoidal_position_encoding(u, v, config.pe_dim)
 
 
