@@ -110,11 +110,33 @@ def test_flipped_or_cropped_frames_miss_the_cache(change):
     with torch.no_grad():
         out = conv(other)
     num_position = len(conv.position_channels)
-    if change == "one_image_flipped":
-        assert counter.seen == [CHANNELS.num_channels]  # the plain convolution
-    else:
-        assert counter.seen == [num_position, CHANNELS.num_channels - num_position]  # a new response
+    # a new response for the changed image (in a batch, the unchanged one's is the cached one)
+    assert counter.seen == [num_position, CHANNELS.num_channels - num_position]
     torch.testing.assert_close(out, _plain(conv, other), rtol=1e-5, atol=1e-5)
+
+
+def _padded_batch(*inputs):
+    """Network inputs ``[C, H, W]`` of different sizes zero-padded to one, as the model's transform batches them."""
+    height, width = max(x.shape[-2] for x in inputs), max(x.shape[-1] for x in inputs)
+    batch = inputs[0].new_zeros(len(inputs), inputs[0].shape[0], height, width)
+    for padded, x in zip(batch, inputs):
+        padded[:, : x.shape[-2], : x.shape[-1]].copy_(x)
+    return batch
+
+
+def test_a_padded_batch_of_frames_of_different_sizes_is_served_per_image():
+    conv = _conv()
+    counter = _CountingInputs(conv)
+    batch = _padded_batch(_network_input(_frame(0, 48, 64))[0], _network_input(_frame(1, 40, 56))[0])
+    with torch.inference_mode():
+        first = conv(batch)
+        second = conv(batch)
+    num_position = len(conv.position_channels)
+    # one response per image on the first call, none on the second
+    assert counter.seen == [num_position, num_position, CHANNELS.num_channels - num_position, CHANNELS.num_channels - num_position]
+    assert len(conv._cache) == 2
+    for out in (first, second):
+        torch.testing.assert_close(out, _plain(conv, batch), rtol=1e-5, atol=1e-5)
 
 
 def test_the_output_does_not_depend_on_the_cache():
@@ -183,7 +205,7 @@ def test_cache_is_bounded():
     with torch.no_grad():
         for size in ((32, 48), (40, 48), (48, 64)):
             conv(_network_input(_frame(0, *size)))
-    assert [key[0][1:] for key in conv._cache] == [(40, 48), (48, 64)]
+    assert [entry.key[0][1:] for entry in conv._cache] == [(40, 48), (48, 64)]
 
 
 def test_copies_and_threads():
@@ -231,9 +253,27 @@ def test_model_predictions_equal_those_of_the_plain_convolution():
         plain.weight = conv.weight
         model.backbone.body.conv1 = plain
         reference = [model([f])[0] for f in frames + frames]
-    assert conv._cache and next(iter(conv._cache.values())).response is not None
+    assert conv._cache and conv._cache[0].response is not None
     for got, expected in zip(cached, reference):
         assert got.keys() == expected.keys()
+        for key in got:
+            torch.testing.assert_close(got[key], expected[key], rtol=1e-4, atol=1e-4)
+
+
+def test_model_serves_a_batch_of_frames_of_different_sizes_from_the_cache():
+    model = _model()
+    conv = model.backbone.body.conv1
+    frames = [_frame(0, 48, 64), _frame(1, 48, 56)]  # resized to different sizes, padded to one
+    with torch.no_grad():
+        model(frames)
+        counter = _CountingInputs(conv)
+        cached = model(frames)
+        plain = nn.Conv2d(conv.in_channels, conv.out_channels, 7, 2, 3, bias=False)
+        plain.weight = conv.weight
+        model.backbone.body.conv1 = plain
+        reference = model(frames)
+    assert counter.seen == [CHANNELS.num_channels - len(conv.position_channels)]  # the image channels only
+    for got, expected in zip(cached, reference):
         for key in got:
             torch.testing.assert_close(got[key], expected[key], rtol=1e-4, atol=1e-4)
 

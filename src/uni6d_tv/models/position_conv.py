@@ -4,15 +4,15 @@ The UV and PE network channels are a function of the pixel's place alone as long
 is not cropped, flipped or rescaled before the model, which is the case at inference: every
 frame of one size then carries the same values there. A convolution is linear in its input,
 ``conv(x) = conv_image(x_image) + conv_position(x_position)``, so the second term can be
-computed once and added. An exact comparison of the position channels with the cached input
-(a memory compare, far cheaper than the convolution) decides whether the cached term applies;
-otherwise it is computed again (the plain convolution runs only for a batch of frames whose
-position channels differ).
+computed once and added. An exact comparison of each image's position channels with a cached
+input (a memory compare, far cheaper than the convolution) decides whether a cached term
+applies; otherwise that image's term is computed and cached. Images of a batch are looked up
+one by one, so a batch of frames of different sizes, zero-padded to one size (and so carrying
+different position channels), is served as well as one frame.
 """
 
 import threading
-from collections import OrderedDict
-from typing import Any, Dict, NamedTuple, Sequence, Tuple
+from typing import Any, Dict, List, NamedTuple, Sequence, Tuple
 
 import torch
 from torch import nn, Tensor
@@ -47,9 +47,11 @@ def _runs(indices: Sequence[int]) -> Tuple[slice, ...]:
 
 
 class _Entry(NamedTuple):
-    """One input size's cached position channels ``[P, H, W]``, the position filters they were
-    convolved with ``[O, P, k, k]``, and their response ``[1, O, H', W']``."""
+    """One image's cached position channels ``[P, H, W]`` with the key of the inputs it fits (shape,
+    dtype, device, autocast), the position filters they were convolved with ``[O, P, k, k]``,
+    and their response ``[1, O, H', W']``."""
 
+    key: Tuple
     position_input: Tensor
     position_weight: Tensor
     response: Tensor
@@ -59,20 +61,19 @@ class PositionCachedConv2d(nn.Conv2d):
     """``nn.Conv2d`` that, at inference, adds a cached response to its position-only input channels.
 
     In training, with autograd recording, or while tracing, scripting or compiling, it is
-    exactly ``nn.Conv2d``. Otherwise, for an input ``[B, C, H, W]`` whose images all carry the
-    same position channels, it convolves the other channels and adds the response to the
-    position channels, taken from the cache when an earlier input of the same shape, dtype,
-    device and autocast state carried exactly (``torch.equal``) the same position channels and
-    met exactly the same position filters; else computed on one image and cached. The output
-    is therefore the same whatever the cache holds (equal to the plain convolution within float
-    rounding). A batch whose images' position channels differ runs the plain convolution.
-    Comparing the filters (each entry keeps a copy of ``weight[:, position_channels]``)
+    exactly ``nn.Conv2d``. Otherwise, for an input ``[B, C, H, W]``, it convolves the other
+    channels of the batch and adds to each image the response to its position channels, taken
+    from the cache when an earlier image of an input of the same shape, dtype, device and
+    autocast state carried exactly (``torch.equal``) the same position channels and met exactly
+    the same position filters; else computed on that image alone and cached. The output is
+    therefore the same whatever the cache holds (equal to the plain convolution within float
+    rounding). Comparing the filters (each entry keeps a copy of ``weight[:, position_channels]``)
     invalidates the cache on any change of the weights, including in-place changes through
     ``.data``, which do not bump the weight's version counter.
 
-    The parameters and the state dict are ``nn.Conv2d``'s. The cache holds at most
-    ``max_entries`` input sizes (least recently used dropped) and is guarded by a lock, so one
-    eval model serves several threads.
+    The parameters and the state dict are ``nn.Conv2d``'s. The cache holds the responses of at
+    most ``max_entries`` distinct images (least recently used dropped) and is guarded by a lock,
+    so one eval model serves several threads.
 
     Args:
         in_channels, out_channels, kernel_size, stride, padding, dilation, bias: as
@@ -80,7 +81,7 @@ class PositionCachedConv2d(nn.Conv2d):
             only for a convolution that is linear in each input channel separately).
         position_channels (sequence of int): the input channels that depend only on the pixel's
             position (see :func:`position_channel_indices`).
-        max_entries (int): input sizes kept.
+        max_entries (int): distinct images' responses kept (frames of one size share one).
     """
 
     def __init__(
@@ -111,7 +112,7 @@ class PositionCachedConv2d(nn.Conv2d):
         self._init_cache()
 
     def _init_cache(self) -> None:
-        self._cache: "OrderedDict[Tuple, _Entry]" = OrderedDict()
+        self._cache: List[_Entry] = []  # least recently used first
         self._lock = threading.Lock()
 
     def clear_cache(self) -> None:
@@ -140,16 +141,34 @@ class PositionCachedConv2d(nn.Conv2d):
             and not torch.compiler.is_compiling()
         )
 
-    def _matches(self, x: Tensor, position_input: Tensor) -> bool:
-        """Whether every image of ``x`` carries exactly ``position_input`` ``[P, H, W]``."""
-        for image in x:
-            start = 0
-            for run in self._position_runs:
-                stop = start + run.stop - run.start
-                if not torch.equal(image[run], position_input[start:stop]):
-                    return False
-                start = stop
+    def _matches(self, image: Tensor, position_input: Tensor) -> bool:
+        """Whether ``image`` ``[C, H, W]`` carries exactly ``position_input`` ``[P, H, W]``."""
+        start = 0
+        for run in self._position_runs:
+            stop = start + run.stop - run.start
+            if not torch.equal(image[run], position_input[start:stop]):
+                return False
+            start = stop
         return True
+
+    def _response(self, image: Tensor, key: Tuple, position_weight: Tensor) -> Tensor:
+        """The ``[1, O, H', W']`` response to the position channels of one image ``[C, H, W]``."""
+        with self._lock:
+            candidates = [e for e in reversed(self._cache) if e.key == key]  # most recent first
+        for entry in candidates:
+            if torch.equal(position_weight, entry.position_weight) and self._matches(image, entry.position_input):
+                with self._lock:  # most recently used now, unless another thread dropped it meanwhile
+                    index = next((i for i, e in enumerate(self._cache) if e is entry), None)
+                    if index is not None:
+                        self._cache.append(self._cache.pop(index))
+                return entry.response
+        position_input = image[self.position_channels]
+        # computed exactly as a cached one is used, so that the output never depends on the cache
+        response = self._conv_forward(position_input[None], position_weight, None)
+        with self._lock:
+            self._cache.append(_Entry(key, position_input, position_weight, response))
+            del self._cache[: max(0, len(self._cache) - self.max_entries)]
+        return response
 
     def forward(self, x: Tensor) -> Tensor:
         if not self._cache_applies(x):
@@ -158,25 +177,8 @@ class PositionCachedConv2d(nn.Conv2d):
         autocast = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else None
         key = (tuple(x.shape[1:]), x.dtype, x.device, autocast)
         position_weight = self.weight[:, self.position_channels]
-        with self._lock:
-            entry = self._cache.get(key)
-            if entry is not None:
-                self._cache.move_to_end(key)
-        if not (
-            entry is not None
-            and torch.equal(position_weight, entry.position_weight)
-            and self._matches(x, entry.position_input)
-        ):
-            position_input = x[0, self.position_channels]
-            if x.shape[0] > 1 and not self._matches(x[1:], position_input):
-                return super().forward(x)  # the images' grids differ: no one response fits them all
-            # computed exactly as a cached one is used, so that the output never depends on the cache
-            response = self._conv_forward(position_input[None], position_weight, None)
-            entry = _Entry(position_input, position_weight, response)
-            with self._lock:
-                self._cache[key] = entry
-                self._cache.move_to_end(key)
-                while len(self._cache) > self.max_entries:
-                    self._cache.popitem(last=False)
+        responses = [self._response(image, key, position_weight) for image in x]
         out = self._conv_forward(x[:, self.image_channels], self.weight[:, self.image_channels], self.bias)
-        return out.add_(entry.response)
+        if all(r is responses[0] for r in responses):
+            return out.add_(responses[0])  # frames of one size share one response: broadcast it
+        return out.add_(torch.cat(responses))
