@@ -35,6 +35,45 @@ def test_bench_inference_prints_ratio_and_encoding_share(capsys):
     assert re.search(r"encoding share of Uni6D time: \d+\.\d+ %", out)
 
 
+def test_bench_inference_prints_the_spread_the_load_and_abc_icp_beside_rt(capsys):
+    import bench_inference
+
+    bench_inference.main(["--size", "64x48", "--arch", "resnet18", "--repeats", "2", "--warmup", "0", "--detections", "3",
+                          "--threads", "1", "--num-classes", "3", "--pose-source", "abc+icp", "--model-points", "16"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert "detections per image: stock 3, uni6d 3" in out  # abc+icp kept as many (checked by the script too)
+    assert re.search(r"^RPN proposals per image: stock \[\d+\], uni6d \[\d+\] \(rpn_nms_thresh=1\.0\)", out, re.M)
+    spread = r"min (\d+\.\d{3}) / median (\d+\.\d{3}) / max (\d+\.\d{3})"
+    match = re.search(rf"per-round ratio Uni6D / stock: {spread} over 2 rounds", out)
+    assert match and float(match[1]) <= float(match[2]) <= float(match[3])
+    assert re.search(rf"process CPU time ratio Uni6D / stock: \d+\.\d{{3}} \(per round {spread}\)", out)
+    assert re.search(r"^Uni6D \(all, abc\+icp\) +\d+\.\d", out, re.M)
+    assert re.search(rf"ratio Uni6D abc\+icp / stock \(medians\): \d+\.\d{{3}} +beside rt's \d+\.\d{{3}}; "
+                     rf"abc\+icp / rt: \d+\.\d{{3}}; per round {spread}", out)  # fmt: skip
+    assert re.search(r"load average \(1 minute\): before \d+\.\d\d, after \d+\.\d\d", out)
+
+
+def test_profile_inference_prints_each_stage_of_both_models(tmp_path, capsys):
+    import profile_inference
+
+    result = profile_inference.main(["--size", "64x48", "--arch", "resnet18", "--detections", "3", "--threads", "1",
+                                     "--rounds", "1", "--top-ops", "4", "--json", str(tmp_path / "profile.json")])  # fmt: skip
+    out = capsys.readouterr().out
+    number = r"-?\d+\.\d"
+    for stage in ("whole forward incl. input", "backbone body (incl. conv1)", "  conv1", "FPN", "RPN", "  box head", "  mask head"):
+        assert re.search(rf"^{re.escape(stage)} +{number} +{number} +{number} \| +{number} +{number} +{number} +1/1$", out, re.M), stage
+    # Uni6D's own stages: no stock column
+    for stage in ("  network_input", "  RT head"):
+        assert re.search(rf"^{re.escape(stage)} +- +{number} +{number} \| +- +{number} +{number} +0/1$", out, re.M), stage
+    assert re.search(r"ratio Uni6D / stock with the profiler on: wall \d+\.\d{3}, CPU \d+\.\d{3}", out)
+    saved = json.loads((tmp_path / "profile.json").read_text())
+    assert saved == json.loads(json.dumps(result)) and len(saved["top_ops"]) == 4
+    stages = {row["stage"]: row for row in saved["stages"]}
+    assert stages["RT head"]["stock_cpu_ms"] is None and stages["RT head"]["uni6d_cpu_ms"] > 0
+    whole = stages["whole forward incl. input"]
+    assert whole["uni6d_cpu_ms"] >= stages["RoI heads (all)"]["uni6d_cpu_ms"] > 0
+
+
 def test_bench_pose_prints_each_source_against_rt(capsys):
     import bench_pose
 
