@@ -9,13 +9,20 @@ In one process, alternating runs of
 
 both with random weights, the same ``detections_per_img`` and a score threshold below any
 softmax score, so that both keep exactly K detections per image (checked) and run their mask
-and pose branches on the same number of boxes. Both resize to the same ``min_size`` /
-``max_size``. Reported: the median time of each, their ratio, and the share of Uni6D's time
-spent encoding the input (``encode_rgbd`` + ``network_input``).
+and pose branches on the same number of boxes. Both RPNs keep every proposal through NMS
+(``--rpn-nms-thresh 1.0``), so both box heads run on ``post_nms_top_n`` proposals, as with
+trained RPNs; at torchvision's 0.7, random weights let the two RPNs keep different numbers
+and the box heads do unequal work (the counts are printed). Both resize to the same
+``min_size`` / ``max_size``. Reported: the median time of each, their ratio, the spread of the
+per-round ratio (min / median / max), the ratio of the process CPU times (the steadier clock
+on a shared machine), the 1-minute load average before and after, and the share of Uni6D's
+time spent encoding the input (``encode_rgbd`` + ``network_input``). ``--pose-source abc+icp``
+gives Uni6D random model points per class and times that pose source too (the abc head, the
+fit and the refinement on all K detections), printed beside ``rt``.
 Targets (issue 14): ratio <= 1.05 including encoding (issue 6: 1.10); encoding <= 3 % of the time.
 Also printed: Uni6D's time against the paper's 39 ms a frame (meaningful on a GPU).
 
-    python benchmarks/bench_inference.py [--size 640x480] [--repeats 7] [--threads N]
+    python benchmarks/bench_inference.py [--size 640x480] [--repeats 7] [--threads N] [--pose-source abc+icp]
     python benchmarks/bench_inference.py --device cuda --amp --channels-last [--compile]
 """
 
