@@ -155,6 +155,22 @@ def test_normals_are_zero_not_nan_where_depth_is_missing():
     assert torch.allclose(normals[0, :, 3:5, 3:6], torch.tensor([0.0, 0.0, -1.0])[:, None, None].expand(3, 2, 3))
 
 
+def test_normals_cross_product_equals_torch_linalg_cross():
+    """The written-out cross product of depth_normals is torch.linalg.cross's within float rounding."""
+    g = torch.Generator().manual_seed(5)
+    points = torch.rand(2, 3, 30, 40, generator=g) + torch.tensor([0.0, 0.0, 0.5])[:, None, None]
+    padded = torch.nn.functional.pad(points, (1, 1, 1, 1))
+    d_u = padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]
+    d_v = padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]
+    normal = torch.linalg.cross(d_u, d_v, dim=-3)
+    normal = torch.where((normal * points).sum(dim=-3, keepdim=True) > 0, -normal, normal)
+    norm = normal.norm(dim=-3, keepdim=True)
+    interior = torch.zeros(30, 40, dtype=torch.bool)
+    interior[1:-1, 1:-1] = True  # border pixels have a missing neighbour: zero normals
+    expected = torch.where(interior, normal / norm, torch.zeros_like(normal))
+    torch.testing.assert_close(depth_normals(points), expected, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("flip", [F.horizontal_flip, F.vertical_flip], ids=["hflip", "vflip"])
 def test_normals_survive_flips_as_the_same_physical_normals(flip):
     g = torch.Generator().manual_seed(3)

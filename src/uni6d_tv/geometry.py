@@ -231,7 +231,10 @@ def depth_normals(points: Tensor, valid: Tensor | None = None, eps: float = 1e-1
     valid_padded = torch.nn.functional.pad(valid.to(points.dtype), (1, 1, 1, 1))
     d_u = padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]
     d_v = padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]
-    normal = torch.linalg.cross(d_u, d_v, dim=-3)
+    # the cross product written out on the channel planes: torch.linalg.cross along a non-last
+    # dimension is several times slower on the CPU, and this runs on every full-resolution frame
+    (ux, uy, uz), (vx, vy, vz) = d_u.unbind(-3), d_v.unbind(-3)
+    normal = torch.stack((uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx), dim=-3)
     facing_away = (normal * points).sum(dim=-3, keepdim=True) > 0
     normal = torch.where(facing_away, -normal, normal)
     norm_sq = (normal * normal).sum(dim=-3, keepdim=True)
