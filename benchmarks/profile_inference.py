@@ -5,10 +5,11 @@ a score threshold below any softmax score). Each round profiles one forward of e
 (alternating which goes first) with ``torch.profiler`` on the CPU (``record_shapes``); every
 stage below is a ``record_function`` range opened by forward hooks on the module that runs
 it, so its time includes the ops inside. Reported per stage: the median over rounds of its
-milliseconds in each model, their difference and the call count; then the ops whose self time
-differs most between the models (grouped by op and input shapes). The medians over rounds damp
-a load change; on a loaded machine the absolute milliseconds grow, so read the differences
-against each other.
+milliseconds in each model, on the profiler's (wall) clock and on the process CPU clock over the
+same range, their differences and the call counts; then the ops whose self time differs most
+between the models (grouped by op and input shapes). On a shared machine the CPU clock is the
+steadier one (it leaves out the time other processes hold the cores), and a stage both models
+run alike shows how far the load alone moves a difference.
 
     python benchmarks/profile_inference.py [--size 640x480] [--rounds 3] [--threads 1] \
         [--json benchmarks/results/inference_profile.json]
