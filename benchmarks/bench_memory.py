@@ -69,7 +69,7 @@ def _release_freed_memory() -> None:
 def _inference_run(model_name: str, args, device: torch.device):
     build_args = SimpleNamespace(
         size=args.size, min_size=None, max_size=None, detections=100, num_classes=22, arch=args.arch,
-        channels=args.channels, channels_last=False, compile=False, rpn_nms_thresh=1.0,
+        channels=args.channels, channels_last=False, compile=False, rpn_nms_thresh=0.7,
     )
     model = bench_inference.build_models(build_args, device)[model_name]
     rgb, depth, K = bench_inference.test_image(*args.size)
