@@ -184,8 +184,10 @@ def main(argv=None) -> None:
     object_points = None
     if args.pose_source is not None:
         # random points: every fit and refinement runs a fixed number of iterations on every
-        # detection, so their cost is that of real objects
-        object_points = 0.05 * torch.randn(args.num_classes, args.model_points, 3)
+        # detection, so their cost is that of real objects. Their own generator leaves the
+        # models' random weights as they are without --pose-source
+        points_generator = torch.Generator().manual_seed(1)
+        object_points = 0.05 * torch.randn(args.num_classes, args.model_points, 3, generator=points_generator)
     models = build_models(args, device, object_points)
     rgb, depth, K = test_image(width, height)
     rgb_host = torch.from_numpy(rgb)
