@@ -10,8 +10,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+import uni6d_tv.frame as frame_module
 from conftest import FEW_PROPOSALS, make_scene
-from uni6d_tv.frame import ChannelConfig, network_input
+from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, network_input
+from uni6d_tv.geometry import sinusoidal_position_encoding
 from uni6d_tv.models import PositionCachedConv2d, uni6d_resnet18_fpn
 from uni6d_tv.models.position_conv import position_channel_indices
 
@@ -108,11 +110,33 @@ def test_flipped_or_cropped_frames_miss_the_cache(change):
     with torch.no_grad():
         out = conv(other)
     num_position = len(conv.position_channels)
-    if change == "one_image_flipped":
-        assert counter.seen == [CHANNELS.num_channels]  # the plain convolution
-    else:
-        assert counter.seen == [num_position, CHANNELS.num_channels - num_position]  # a new response
+    # a new response for the changed image (in a batch, the unchanged one's is the cached one)
+    assert counter.seen == [num_position, CHANNELS.num_channels - num_position]
     torch.testing.assert_close(out, _plain(conv, other), rtol=1e-5, atol=1e-5)
+
+
+def _padded_batch(*inputs):
+    """Network inputs ``[C, H, W]`` of different sizes zero-padded to one, as the model's transform batches them."""
+    height, width = max(x.shape[-2] for x in inputs), max(x.shape[-1] for x in inputs)
+    batch = inputs[0].new_zeros(len(inputs), inputs[0].shape[0], height, width)
+    for padded, x in zip(batch, inputs):
+        padded[:, : x.shape[-2], : x.shape[-1]].copy_(x)
+    return batch
+
+
+def test_a_padded_batch_of_frames_of_different_sizes_is_served_per_image():
+    conv = _conv()
+    counter = _CountingInputs(conv)
+    batch = _padded_batch(_network_input(_frame(0, 48, 64))[0], _network_input(_frame(1, 40, 56))[0])
+    with torch.inference_mode():
+        first = conv(batch)
+        second = conv(batch)
+    num_position = len(conv.position_channels)
+    # one response per image on the first call, none on the second
+    assert counter.seen == [num_position, num_position, CHANNELS.num_channels - num_position, CHANNELS.num_channels - num_position]
+    assert len(conv._cache) == 2
+    for out in (first, second):
+        torch.testing.assert_close(out, _plain(conv, batch), rtol=1e-5, atol=1e-5)
 
 
 def test_the_output_does_not_depend_on_the_cache():
@@ -181,7 +205,7 @@ def test_cache_is_bounded():
     with torch.no_grad():
         for size in ((32, 48), (40, 48), (48, 64)):
             conv(_network_input(_frame(0, *size)))
-    assert [key[0][1:] for key in conv._cache] == [(40, 48), (48, 64)]
+    assert [entry.key[0][1:] for entry in conv._cache] == [(40, 48), (48, 64)]
 
 
 def test_copies_and_threads():
@@ -229,9 +253,27 @@ def test_model_predictions_equal_those_of_the_plain_convolution():
         plain.weight = conv.weight
         model.backbone.body.conv1 = plain
         reference = [model([f])[0] for f in frames + frames]
-    assert conv._cache and next(iter(conv._cache.values())).response is not None
+    assert conv._cache and conv._cache[0].response is not None
     for got, expected in zip(cached, reference):
         assert got.keys() == expected.keys()
+        for key in got:
+            torch.testing.assert_close(got[key], expected[key], rtol=1e-4, atol=1e-4)
+
+
+def test_model_serves_a_batch_of_frames_of_different_sizes_from_the_cache():
+    model = _model()
+    conv = model.backbone.body.conv1
+    frames = [_frame(0, 48, 64), _frame(1, 48, 56)]  # resized to different sizes, padded to one
+    with torch.no_grad():
+        model(frames)
+        counter = _CountingInputs(conv)
+        cached = model(frames)
+        plain = nn.Conv2d(conv.in_channels, conv.out_channels, 7, 2, 3, bias=False)
+        plain.weight = conv.weight
+        model.backbone.body.conv1 = plain
+        reference = model(frames)
+    assert counter.seen == [CHANNELS.num_channels - len(conv.position_channels)]  # the image channels only
+    for got, expected in zip(cached, reference):
         for key in got:
             torch.testing.assert_close(got[key], expected[key], rtol=1e-4, atol=1e-4)
 
@@ -258,3 +300,58 @@ def test_state_dict_is_that_of_the_plain_convolution():
             out = model([frame])[0]
         expected = old([frame])[0]
     torch.testing.assert_close(out["boxes"], expected["boxes"], rtol=1e-4, atol=1e-4)
+
+
+def _straightforward_pe(frames):
+    """The PE channels computed on every pixel, as without the broadcast fast path."""
+    u, v = frames[..., FRAME_LAYOUT.uv, :, :].unbind(-3)
+    return sinusoidal_position_encoding(u, v, CHANNELS.pe_dim)
+
+
+def _pe_channels(frames):
+    names = CHANNELS.names
+    first = names.index("pe_u_sin0")
+    return network_input(frames, CHANNELS)[..., first : first + CHANNELS.pe_dim, :, :]
+
+
+@pytest.mark.parametrize("change", ["none", "flip", "crop", "batch", "transposed", "one_pixel_moved"])
+def test_network_input_pe_equals_the_per_pixel_encoding(change, monkeypatch):
+    """The PE of a frame whose u is constant down each column and v along each row is encoded on one
+    row and column and broadcast; any other frame per pixel; both equal the per-pixel encoding."""
+    frame = _frame(0, height=40, width=56).as_subclass(torch.Tensor)
+    if change == "flip":
+        frame = frame.flip(-1)
+    elif change == "crop":
+        frame = frame[:, 5:, 7:]
+    elif change == "batch":
+        frame = torch.stack([frame, frame.flip(-2)])
+    elif change == "transposed":  # u now varies down the columns: no broadcast applies
+        frame = frame.transpose(-1, -2).contiguous()
+    elif change == "one_pixel_moved":
+        frame = frame.clone()
+        frame[FRAME_LAYOUT.uv.start, 3, 4] += 0.5
+    encoded_shapes = []
+    original = frame_module.sinusoidal_position_encoding
+
+    def recording(u, v, dim):
+        encoded_shapes.append(tuple(u.shape[-2:]))
+        return original(u, v, dim)
+
+    monkeypatch.setattr(frame_module, "sinusoidal_position_encoding", recording)
+    pe = _pe_channels(frame)
+    torch.testing.assert_close(pe, _straightforward_pe(frame), rtol=1e-5, atol=1e-5)
+    height, width = frame.shape[-2:]
+    if change in ("transposed", "one_pixel_moved"):
+        assert encoded_shapes == [(height, width)]
+    else:
+        assert encoded_shapes == [(1, width), (height, 1)]
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning", "ignore::torch.jit.TracerWarning")
+def test_network_input_pe_while_tracing_is_per_pixel():
+    """A trace records the per-pixel encoding, so the graph is right for any frame, also a warped one."""
+    frame = _frame(0).as_subclass(torch.Tensor)
+    traced = torch.jit.trace(_pe_channels, (frame,), check_trace=False)
+    sheared = frame.clone()
+    sheared[FRAME_LAYOUT.uv.start] += 0.5 * torch.arange(frame.shape[1])[:, None]  # u now changes down a column
+    torch.testing.assert_close(traced(sheared), _straightforward_pe(sheared), rtol=1e-5, atol=1e-5)
