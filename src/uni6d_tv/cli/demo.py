@@ -32,7 +32,8 @@ renders realistic scenes of the objects its frames show, with their own textures
 frames' camera and the depth sensor fitted to real frames, trains on them and scores the
 model on --real-set's real frames (60 at most, evenly spread), written at
 the demo's image size into <out>/data/test_real, beside held-out synthetic images: the
-sim-to-real gap (256x192, 240 images, 16 epochs, 60 real frames); --quick is a smaller run.
+sim-to-real gap (256x192, 240 images, 16 epochs, 60 real frames: sized for a budget of 30
+minutes on 2 cores); --quick is a smaller run.
 """
 
 
