@@ -47,6 +47,7 @@ from _common import REPO_ROOT, SHARED_YCBV_MODELS, cpu_model, load_average  # no
 from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_SYMMETRIC_IDS  # noqa: E402
 from uni6d_tv.engine import ModelArgs, Recipe, TrainConfig, train_recipe  # noqa: E402
+from uni6d_tv.engine.config import scaled_paper_schedule  # noqa: E402
 from uni6d_tv.engine.evaluate import evaluate  # noqa: E402
 from uni6d_tv.frame import ChannelConfig  # noqa: E402
 from uni6d_tv.transforms import Uni6DPresetTrain  # noqa: E402
@@ -225,15 +226,9 @@ def recipe(run: Run, settings: Settings, epochs: int) -> Recipe:
         },
     )
     config = TrainConfig(
-        epochs=epochs,
-        schedule_epochs=epochs,
+        **scaled_paper_schedule(epochs),
         batch_size=settings.batch_size,
         lr=settings.lr,
-        warmup_epochs=min(1.0, epochs / 10),
-        lr_milestones=(round(0.75 * epochs), round(0.9 * epochs)),
-        # λ0 rises only as the learning rate drops, as in the paper's recipe
-        rt_weights=(1.0, 5.0, 10.0),
-        rt_weight_milestones=(0, round(0.75 * epochs), round(0.9 * epochs)),
         grad_clip_norm=settings.grad_clip_norm,
         seed=settings.seed,
         device="cpu",

@@ -34,6 +34,7 @@ from _common import load_average, print_header  # noqa: E402
 from bench_inference import parse_size  # noqa: E402
 from uni6d_tv.datasets import BOPDataset, YCBV_CLASSES, YCBV_SYMMETRIC_IDS  # noqa: E402
 from uni6d_tv.engine import ModelArgs, Recipe, TrainConfig, train_recipe  # noqa: E402
+from uni6d_tv.engine.config import scaled_paper_schedule  # noqa: E402
 from uni6d_tv.engine.data import collate_fn, spread_frames  # noqa: E402
 from uni6d_tv.engine.device import synchronize, to_device  # noqa: E402
 from uni6d_tv.engine.evaluate import evaluate  # noqa: E402
@@ -186,16 +187,10 @@ def main(argv=None) -> None:
            f"in {args.train_minutes} minutes", started)
 
     config = TrainConfig(
-        epochs=epochs,
-        schedule_epochs=epochs,
+        **scaled_paper_schedule(epochs),
         batch_size=args.batch_size,
         workers=args.workers,
         lr=args.lr,
-        warmup_epochs=min(1.0, epochs / 10),
-        lr_milestones=(round(0.75 * epochs), round(0.9 * epochs)),
-        # λ0 rises only as the learning rate drops, as in the paper's recipe
-        rt_weights=(1.0, 5.0, 10.0),
-        rt_weight_milestones=(0, round(0.75 * epochs), round(0.9 * epochs)),
         grad_clip_norm=10.0,
         device=str(device),
         amp=True,

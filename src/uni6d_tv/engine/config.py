@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Tuple, Union
 
-__all__ = ["TrainConfig", "OPTIMIZERS"]
+__all__ = ["TrainConfig", "OPTIMIZERS", "scaled_paper_schedule"]
 
 #: The optimisers :class:`TrainConfig` can name.
 OPTIMIZERS = ("sgd", "adamw")
@@ -225,3 +225,17 @@ class TrainConfig:
             if a != b:
                 out.append(f"{f.name}: {a!r} != {b!r}")
         return out
+
+
+def scaled_paper_schedule(epochs: int) -> Dict[str, Any]:
+    """The paper's schedule shape compressed into ``epochs``, as :class:`TrainConfig` fields.
+
+    A warm-up of at most one epoch, the learning rate ×0.1 at 75 % and 90 % of the run, and λ0
+    raised 1 -> 5 -> 10 at the same points: λ0 rises only as the learning rate drops, as in the
+    paper's recipe.
+    """
+    drops = (round(0.75 * epochs), round(0.9 * epochs))
+    return dict(
+        epochs=epochs, schedule_epochs=epochs, warmup_epochs=min(1.0, epochs / 10), lr_milestones=drops,
+        rt_weights=(1.0, 5.0, 10.0), rt_weight_milestones=(0, *drops),
+    )
