@@ -15,7 +15,7 @@ from conftest import FEW_PROPOSALS, make_scene
 from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, network_input
 from uni6d_tv.geometry import sinusoidal_position_encoding
 from uni6d_tv.models import PositionCachedConv2d, uni6d_resnet18_fpn
-from uni6d_tv.models.position_conv import position_channel_indices
+from uni6d_tv.models.position_conv import _equal, position_channel_indices
 
 CHANNELS = ChannelConfig(pe_dim=8)
 
@@ -78,6 +78,32 @@ def test_cached_path_equals_the_plain_convolution(bias):
     assert counter.seen == [num_position, num_image, num_image, num_image]
     for x, out in zip((first, second, first), outputs):
         torch.testing.assert_close(out, _plain(conv, x), rtol=1e-5, atol=1e-5)
+
+
+def test_the_image_channels_reach_the_convolution_as_indexing_gives_them():
+    """The image channels are copied as slices, not gathered by a list index: the same values."""
+    conv = _conv()
+    seen = []
+    original = conv._conv_forward
+    conv._conv_forward = lambda x, weight, bias: (seen.append(x), original(x, weight, bias))[1]
+    x = _network_input(_frame(0))
+    with torch.no_grad():
+        conv(x)
+    assert torch.equal(seen[-1], x[:, conv.image_channels])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.float16, torch.bfloat16])
+def test_the_cache_compare_is_torch_equal(dtype):
+    """NumPy's compare (float dtypes on the CPU) decides as torch.equal does, NaN and signed zeros included."""
+    a = torch.randn(3, 5, 7).to(dtype)
+    moved, nan, zero, minus_zero = a.clone(), a.clone(), a.clone(), a.clone()
+    moved[1, 2, 3] += 1
+    nan[0, 0, 0] = float("nan")
+    zero[2, 4, 6], minus_zero[2, 4, 6] = 0.0, -0.0
+    pairs = [(a, a.clone()), (a, moved), (nan, nan.clone()), (zero, minus_zero), (a[:, 1:], a.clone()[:, 1:])]
+    for first, second in pairs:
+        assert _equal(first, second) == torch.equal(first, second)
+    assert [_equal(*pair) for pair in pairs] == [True, False, False, True, True]
 
 
 def test_a_batch_of_frames_of_one_size_shares_the_response():

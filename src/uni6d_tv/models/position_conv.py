@@ -14,6 +14,7 @@ different position channels), is served as well as one frame.
 import threading
 from typing import Any, Dict, List, NamedTuple, Sequence, Tuple
 
+import numpy as np
 import torch
 from torch import nn, Tensor
 
@@ -44,6 +45,19 @@ def _runs(indices: Sequence[int]) -> Tuple[slice, ...]:
             runs.append(slice(start, index + 1))
             start = None
     return tuple(runs)
+
+
+# the dtypes that NumPy holds as they are, so that its compare sees the same values
+_NUMPY_DTYPES = (torch.float32, torch.float64, torch.float16)
+
+
+def _equal(a: Tensor, b: Tensor) -> bool:
+    """``torch.equal`` of two tensors of one shape and dtype. On the CPU it runs as NumPy's
+    vectorised compare, which is several times faster than ``torch.equal``'s element loop over
+    the position channels of every frame (NaN differs from NaN in both)."""
+    if a.device.type == "cpu" and b.device.type == "cpu" and a.dtype == b.dtype and a.dtype in _NUMPY_DTYPES:
+        return bool(np.array_equal(a.detach().numpy(), b.detach().numpy()))
+    return torch.equal(a, b)
 
 
 class _Entry(NamedTuple):
@@ -109,6 +123,7 @@ class PositionCachedConv2d(nn.Conv2d):
         self.image_channels = [c for c in range(in_channels) if c not in set(position)]
         self.max_entries = max_entries
         self._position_runs = _runs(self.position_channels)
+        self._image_runs = _runs(self.image_channels)
         self._init_cache()
 
     def _init_cache(self) -> None:
@@ -146,7 +161,7 @@ class PositionCachedConv2d(nn.Conv2d):
         start = 0
         for run in self._position_runs:
             stop = start + run.stop - run.start
-            if not torch.equal(image[run], position_input[start:stop]):
+            if not _equal(image[run], position_input[start:stop]):
                 return False
             start = stop
         return True
@@ -178,7 +193,10 @@ class PositionCachedConv2d(nn.Conv2d):
         key = (tuple(x.shape[1:]), x.dtype, x.device, autocast)
         position_weight = self.weight[:, self.position_channels]
         responses = [self._response(image, key, position_weight) for image in x]
-        out = self._conv_forward(x[:, self.image_channels], self.weight[:, self.image_channels], self.bias)
+        # the image channels as slices, concatenated: a copy of whole planes, where indexing with
+        # a list of channels gathers element by element
+        image_input = torch.cat([x[:, run] for run in self._image_runs], dim=1)
+        out = self._conv_forward(image_input, self.weight[:, self.image_channels], self.bias)
         if all(r is responses[0] for r in responses):
             return out.add_(responses[0])  # frames of one size share one response: broadcast it
         return out.add_(torch.cat(responses))

@@ -114,8 +114,10 @@ def check_images(images: Any, *, channels: ChannelConfig, dtype: Optional[torch.
     sizes = []
     for index, image in enumerate(images):
         check_frame(image, channels=channels, dtype=dtype, name=f"images[{index}]")
-        # one pass: NaN propagates into the channel minima and maxima
-        minima, maxima = image.detach().flatten(1).aminmax(dim=1)
+        # NaN propagates into the channel minima and maxima; amin and amax, two passes, are still
+        # cheaper on the CPU than one aminmax along a dimension
+        flat = image.detach().flatten(1)
+        minima, maxima = flat.amin(dim=1), flat.amax(dim=1)
         minima, maxima = minima.cpu().double(), maxima.cpu().double()
         within = (minima >= low) & (maxima <= high)
         if torch.compiler.is_compiling():
