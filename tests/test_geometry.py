@@ -171,6 +171,40 @@ def test_normals_cross_product_equals_torch_linalg_cross():
     torch.testing.assert_close(depth_normals(points), expected, rtol=1e-5, atol=1e-5)
 
 
+def _normals_with_where(points, eps=1e-12):
+    """depth_normals as first written: torch.where for the flip and the zeroing, float validity products."""
+    valid = points[..., 2, :, :] > 0
+    padded = torch.nn.functional.pad(points, (1, 1, 1, 1))
+    valid_padded = torch.nn.functional.pad(valid.to(points.dtype), (1, 1, 1, 1))
+    d_u = padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]
+    d_v = padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]
+    (ux, uy, uz), (vx, vy, vz) = d_u.unbind(-3), d_v.unbind(-3)
+    normal = torch.stack((uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx), dim=-3)
+    normal = torch.where((normal * points).sum(dim=-3, keepdim=True) > 0, -normal, normal)
+    norm_sq = (normal * normal).sum(dim=-3, keepdim=True)
+    neighbours = (
+        valid_padded[..., 1:-1, 2:] * valid_padded[..., 1:-1, :-2] * valid_padded[..., 2:, 1:-1]
+        * valid_padded[..., :-2, 1:-1] * valid.to(points.dtype)
+    )[..., None, :, :]  # fmt: skip
+    ok = (norm_sq > eps) & (neighbours > 0)
+    return torch.where(ok, normal * torch.rsqrt(norm_sq.clamp_min(eps)), torch.zeros_like(normal))
+
+
+def test_normals_equal_the_torch_where_formulation_bit_for_bit():
+    """The flip and the zeroing as plane products and an in-place fill give the very same bits."""
+    g = torch.Generator().manual_seed(7)
+    points = torch.rand(2, 3, 30, 40, generator=g) - 0.5
+    points[:, 2] += 1.0
+    points[:, 2][torch.rand(2, 30, 40, generator=g) < 0.1] = 0.0  # holes
+    points[1, :, 10:14, 10:20] = points[1, :, 10:11, 10:11]  # a degenerate (constant) patch
+    points[0, :2, 20:22, 5:8] = float("nan")  # NaN x, y at missing depth stay zero normals
+    points[0, 2, 20:22, 5:8] = 0.0
+    expected = _normals_with_where(points)
+    normals = depth_normals(points)
+    assert torch.equal(normals.view(torch.int32), expected.view(torch.int32))
+    assert torch.isfinite(normals).all()
+
+
 @pytest.mark.parametrize("flip", [F.horizontal_flip, F.vertical_flip], ids=["hflip", "vflip"])
 def test_normals_survive_flips_as_the_same_physical_normals(flip):
     g = torch.Generator().manual_seed(3)

@@ -228,25 +228,27 @@ def depth_normals(points: Tensor, valid: Tensor | None = None, eps: float = 1e-1
         valid = points[..., 2, :, :] > 0
     # border pixels have a missing neighbour, so the padding values never reach the output
     padded = torch.nn.functional.pad(points, (1, 1, 1, 1))
-    valid_padded = torch.nn.functional.pad(valid.to(points.dtype), (1, 1, 1, 1))
+    valid_padded = torch.nn.functional.pad(valid.to(torch.uint8), (1, 1, 1, 1)).to(torch.bool)
     d_u = padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]
     d_v = padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]
     # the cross product written out on the channel planes: torch.linalg.cross along a non-last
     # dimension is several times slower on the CPU, and this runs on every full-resolution frame
     (ux, uy, uz), (vx, vy, vz) = d_u.unbind(-3), d_v.unbind(-3)
     normal = torch.stack((uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx), dim=-3)
+    # the flip as a product with one [..., 1, H, W] plane of -1 and 1 (exact), not torch.where
+    # over the three channels, which is slower on the CPU
     facing_away = (normal * points).sum(dim=-3, keepdim=True) > 0
-    normal = torch.where(facing_away, -normal, normal)
+    normal = normal * (1.0 - 2.0 * facing_away.to(points.dtype))
     norm_sq = (normal * normal).sum(dim=-3, keepdim=True)
     neighbourhood_valid = (
         valid_padded[..., 1:-1, 2:]
-        * valid_padded[..., 1:-1, :-2]
-        * valid_padded[..., 2:, 1:-1]
-        * valid_padded[..., :-2, 1:-1]
-        * valid.to(points.dtype)
+        & valid_padded[..., 1:-1, :-2]
+        & valid_padded[..., 2:, 1:-1]
+        & valid_padded[..., :-2, 1:-1]
+        & valid
     )[..., None, :, :]
-    ok = (norm_sq > eps) & (neighbourhood_valid > 0)
-    return torch.where(ok, normal * torch.rsqrt(norm_sq.clamp_min(eps)), torch.zeros_like(normal))
+    ok = (norm_sq > eps) & neighbourhood_valid
+    return (normal * torch.rsqrt(norm_sq.clamp_min(eps))).masked_fill_(~ok, 0.0)
 
 
 def quaternion_to_rotation_matrix(q: Tensor) -> Tensor:
