@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from torchvision import tv_tensors
 
 from uni6d_tv.frame import FRAME_LAYOUT, ChannelConfig, encode_rgbd, frame_points, network_input
-from uni6d_tv.geometry import depth_normals, pixel_grid
+from uni6d_tv.geometry import backproject, depth_normals, pixel_grid
 from uni6d_tv.tv_tensors import ObjectCoordinates, RGBDFrame
 
 L = FRAME_LAYOUT
@@ -96,6 +96,36 @@ def test_bad_input_gets_a_clear_error(change, error, message):
         args[key] = fn(args[key])
     with pytest.raises(error, match=message):
         encode_rgbd(args["rgb"], args["depth"], args["K"])
+
+
+@pytest.mark.parametrize("skew", [0.0, 2.5])
+def test_encode_equals_the_backprojection_of_every_pixel_bit_for_bit(skew):
+    """encode_rgbd backprojects one row of u and one column of v, broadcast: the very bits of the
+    per-pixel backprojection on the full pixel grid."""
+    rgb, depth = _images(30, 40, seed=3)
+    depth[::7, ::5] = 0.0
+    K = torch.tensor(K_VGA, dtype=torch.float64)
+    K[0, 1] = skew
+    frame = encode_rgbd(rgb, depth, K).as_subclass(torch.Tensor)
+    u, v = pixel_grid(30, 40, dtype=torch.float64)
+    u, v = u.contiguous(), v.contiguous()
+    xyz = backproject(depth.to(torch.float64), u, v, K).to(torch.float32)
+    expected = torch.cat((rgb.permute(2, 0, 1).float() / 255.0, depth[None], u[None].float(), v[None].float(), xyz[:2]))
+    assert torch.equal(frame.view(torch.int32), expected.view(torch.int32))
+
+
+@pytest.mark.parametrize("measured", [[1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 4.0]], ids=["odd", "even"])
+def test_the_depth_unit_check_reads_the_lower_median_of_the_measured_pixels(measured):
+    """Missing pixels (0) are left out of the median, which is the lower one of an even count, as
+    torch.median gives: 2.0 here, whatever the number of holes."""
+    rgb, _ = _images(4, 6)
+    depth = torch.zeros(4, 6)
+    depth.view(-1)[: len(measured)] = torch.tensor(measured)
+    encode_rgbd(rgb, depth, K_VGA, max_depth=2.0)  # at the limit: accepted
+    with pytest.raises(ValueError, match=r"depth median 2 is beyond max_depth=1.99"):
+        encode_rgbd(rgb, depth, K_VGA, max_depth=1.99)
+    with pytest.raises(ValueError, match=r"depth median 2 m is below min_depth=2.01"):
+        encode_rgbd(rgb, depth, K_VGA, min_depth=2.01)
 
 
 def test_non_finite_depth_is_missing_with_a_warning():

@@ -422,8 +422,8 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, ma
             "for millimetre PNGs, 1/10000 for YCB-Video) or convert to metres first"
         )
     depth = depth.to(torch.float32)
-    non_finite = ~torch.isfinite(depth)
-    if non_finite.any():
+    if not torch.isfinite(depth).all():
+        non_finite = ~torch.isfinite(depth)
         warnings.warn(
             f"depth has {int(non_finite.sum())} NaN/inf pixels; they are treated as missing (0)",
             stacklevel=3,
@@ -431,10 +431,12 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, ma
         depth = torch.where(non_finite, torch.zeros_like(depth), depth)
     if (depth < 0).any():
         raise ValueError(f"depth must be non-negative metres, got minimum {depth.min().item():.4g}")
-    measured = depth[depth > 0]
-    if measured.numel() == 0:
+    measured = depth > 0
+    if not measured.any():
         raise ValueError("depth has no valid pixel (all zero, NaN or inf): expected metric depth > 0 somewhere")
-    median = measured.median().item()
+    # the median of the measured pixels, with missing ones NaN: nanmedian skips them, and no
+    # copy of the measured values is gathered first
+    median = depth.masked_fill(~measured, float("nan")).nanmedian().item()
     if median > max_depth:
         raise ValueError(
             f"depth median {median:.4g} is beyond max_depth={max_depth} m: it looks like millimetres "
@@ -531,6 +533,10 @@ def encode_rgbd(
     height, width = depth.shape
     _check_plausible_intrinsics(K, height, width)
     u, v = pixel_grid(height, width, dtype=torch.float64, device=depth.device)
-    xyz = backproject(depth.to(torch.float64), u, v, K).to(torch.float32)
-    frame = torch.cat((rgb, depth[None], u[None].float(), v[None].float(), xyz[:2]), dim=0)
+    # u is the same down each column and v along each row, so backproject takes one row of u and
+    # one column of v: broadcast, they give the same values with fewer operations on whole planes
+    u, v = u[:1], v[:, :1]
+    xy = backproject(depth.to(torch.float64), u, v, K)[:2].to(torch.float32)
+    plane = (1, height, width)
+    frame = torch.cat((rgb, depth[None], u.float().expand(plane), v.float().expand(plane), xy), dim=0)
     return RGBDFrame(frame)
