@@ -242,6 +242,20 @@ def test_network_input_is_batched_and_stays_on_the_input_device():
         network_input(frames[:, :4], config)
 
 
+@pytest.mark.parametrize("spec", ["all", "rgbd", "rgbd+pe+nrm"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_network_input_normalized_is_the_normalised_input_bit_for_bit(spec, dtype):
+    """Each group normalised before the concatenation: the bits of normalising the whole input after it."""
+    frames = torch.stack([make_scene(20, 24, seed=s, num_objects=1).frame.as_subclass(torch.Tensor) for s in range(2)])
+    frames = frames.to(dtype)
+    config = ChannelConfig.parse(spec, pe_dim=8, depth_mean=0.9, depth_std=0.3)
+    mean = torch.tensor(config.image_mean, dtype=dtype)[:, None, None]
+    std = torch.tensor(config.image_std, dtype=dtype)[:, None, None]
+    expected = (network_input(frames, config) - mean) / std
+    assert torch.equal(network_input(frames, config, normalized=True), expected)
+    assert not torch.equal(network_input(frames, config), expected)
+
+
 def test_image_mean_and_std_follow_the_config():
     config = ChannelConfig(reference_size=(640, 480), depth_mean=1.2, depth_std=0.4, xy_std=0.25, pe_dim=4)
     mean, std = dict(zip(config.names, config.image_mean)), dict(zip(config.names, config.image_std))

@@ -339,20 +339,33 @@ def frame_points(frames: Tensor) -> Tensor:
     return torch.cat((frames[..., FRAME_LAYOUT.xy, :, :], frames[..., FRAME_LAYOUT.depth : FRAME_LAYOUT.depth + 1, :, :]), dim=-3)
 
 
-def network_input(frames: Tensor, config: ChannelConfig) -> Tensor:
-    """Derive the configured network channels (unnormalised) from frames.
+def network_input(frames: Tensor, config: ChannelConfig, *, normalized: bool = False) -> Tensor:
+    """Derive the configured network channels from frames.
 
     Runs on the frames' device, so PE and normals cost GPU time when the model is on a GPU.
 
     Args:
         frames (Tensor): ``[..., 8, H, W]`` frames (see ``FRAME_LAYOUT``).
         config (ChannelConfig): the channels to produce.
+        normalized (bool): each channel as ``(value - mean) / std`` with ``config.image_mean`` /
+            ``config.image_std``, as the model's transform feeds them to the network. Each group of
+            channels is normalised before the groups are concatenated, so the result is written
+            once; groups of mean 0 and std 1 (PE, normals) are left as they are.
 
     Returns:
         Tensor: ``[..., config.num_channels, H, W]`` in the order of ``config.names``.
     """
     _check_frame(frames)
-    return torch.cat([group.produce(frames, config) for group in config._groups()], dim=-3)
+    groups = []
+    for group in config._groups():
+        values = group.produce(frames, config)
+        mean, std = group.mean(config), group.std(config)
+        if normalized and any((m, s) != (0.0, 1.0) for m, s in zip(mean, std)):
+            mean = torch.as_tensor(mean, dtype=values.dtype, device=values.device)[:, None, None]
+            std = torch.as_tensor(std, dtype=values.dtype, device=values.device)[:, None, None]
+            values = values.sub(mean).div_(std)
+        groups.append(values)
+    return torch.cat(groups, dim=-3)
 
 
 # --- encode_rgbd -------------------------------------------------------------------------------

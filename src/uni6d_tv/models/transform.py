@@ -99,7 +99,7 @@ class Uni6DTransform(GeneralizedRCNNTransform):
     ):
         mean, std = list(channels.image_mean), list(channels.image_std)
         super().__init__(min_size, max_size, mean, std, size_divisible, fixed_size, **kwargs)
-        self._set_channels(channels)
+        self.channels = channels
 
     @classmethod
     def extend(cls, transform: GeneralizedRCNNTransform, channels: ChannelConfig) -> "Uni6DTransform":
@@ -113,15 +113,8 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         """
         extended = module_as_subclass(transform, cls)
         extended.image_mean, extended.image_std = list(channels.image_mean), list(channels.image_std)
-        extended._set_channels(channels)
+        extended.channels = channels
         return extended
-
-    def _set_channels(self, channels: ChannelConfig) -> None:
-        self.channels = channels
-        # PE and normals (the last channels) are already unit-scale (mean 0, std 1), so only
-        # the channels before them are normalised: it saves a pass over most of the input
-        unit = [(m, s) == (0.0, 1.0) for m, s in zip(channels.image_mean, channels.image_std)]
-        self._num_scaled = len(unit) - next((i for i, u in enumerate(reversed(unit)) if not u), len(unit))
 
     def normalize(self, image: Tensor) -> Tensor:
         """Derive and normalise the network input of one frame.
@@ -135,14 +128,7 @@ class Uni6DTransform(GeneralizedRCNNTransform):
         Returns:
             Tensor: ``[channels.num_channels, H, W]``.
         """
-        network = network_input(image, self.channels)
-        scaled = slice(0, self._num_scaled)
-        mean = torch.as_tensor(self.image_mean[scaled], dtype=network.dtype, device=network.device)
-        std = torch.as_tensor(self.image_std[scaled], dtype=network.dtype, device=network.device)
-        # assigned to the slice of the fresh tensor: ONNX export keeps an assignment but drops
-        # in-place arithmetic on a view (network[scaled].sub_().div_() exports unnormalised)
-        network[scaled] = network[scaled].sub(mean[:, None, None]).div_(std[:, None, None])
-        return network
+        return network_input(image, self.channels, normalized=True)
 
     def resize(
         self, image: Tensor, target: Optional[Dict[str, Tensor]] = None
