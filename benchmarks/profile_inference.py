@@ -6,10 +6,12 @@ a score threshold below any softmax score). Each round profiles one forward of e
 stage below is a ``record_function`` range opened by forward hooks on the module that runs
 it, so its time includes the ops inside. Reported per stage: the median over rounds of its
 milliseconds in each model, on the profiler's (wall) clock and on the process CPU clock over the
-same range, their differences and the call counts; then the ops whose self time differs most
-between the models (grouped by op and input shapes). On a shared machine the CPU clock is the
-steadier one (it leaves out the time other processes hold the cores), and a stage both models
-run alike shows how far the load alone moves a difference.
+same range, their differences and the call counts; then, per stage, the part of that CPU time
+spent in the kernel and the minor page faults (a fresh allocation too large for the allocator
+to keep is mapped anew and faulted in page by page on every call); then the ops whose self time
+differs most between the models (grouped by op and input shapes). On a shared machine the CPU
+clock is the steadier one (it leaves out the time other processes hold the cores), and a stage
+both models run alike shows how far the load alone moves a difference.
 
     python benchmarks/profile_inference.py [--size 640x480] [--rounds 3] [--threads 1] \
         [--json benchmarks/results/inference_profile.json]
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import sys
 import time
@@ -71,34 +74,48 @@ def _module(model: nn.Module, path: str):
         return None
 
 
-class _Stage:
-    """A ``record_function`` range that also adds the process CPU time it took to ``cpu_ms[label]``."""
+def _system_and_faults() -> Tuple[float, int]:
+    """The process's kernel CPU seconds and minor page faults so far."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_stime, usage.ru_minflt
 
-    def __init__(self, label: str, cpu_ms: Dict[str, float]):
-        self.label, self.cpu_ms = label, cpu_ms
+
+class _Stage:
+    """A ``record_function`` range that also adds the process CPU time it took to ``cpu_ms[label]``,
+    the kernel's part of it to ``sys_ms[label]`` and its minor page faults to ``faults[label]``."""
+
+    def __init__(self, label: str, cpu_ms: Dict[str, float], sys_ms: Dict[str, float], faults: Dict[str, int]):
+        self.label, self.cpu_ms, self.sys_ms, self.faults = label, cpu_ms, sys_ms, faults
         self.range = record_function(label)
 
     def __enter__(self):
         self.range.__enter__()
         self.started = time.process_time()
+        self.started_system, self.started_faults = _system_and_faults()
         return self
 
     def __exit__(self, *exc):
+        system, faults = _system_and_faults()
         self.cpu_ms[self.label] = self.cpu_ms.get(self.label, 0.0) + 1e3 * (time.process_time() - self.started)
+        self.sys_ms[self.label] = self.sys_ms.get(self.label, 0.0) + 1e3 * (system - self.started_system)
+        self.faults[self.label] = self.faults.get(self.label, 0) + faults - self.started_faults
         self.range.__exit__(*exc)
 
 
 class _Stages:
-    """While active, runs each stage of one model inside a :class:`_Stage`; ``cpu_ms`` collects their CPU times."""
+    """While active, runs each stage of one model inside a :class:`_Stage`; ``cpu_ms``, ``sys_ms``
+    and ``faults`` collect their CPU times, kernel times and minor page faults."""
 
     def __init__(self, model: nn.Module):
         self.model = model
         self.undo: List[Callable[[], None]] = []
         self.open: Dict[int, List[_Stage]] = defaultdict(list)
         self.cpu_ms: Dict[str, float] = {}
+        self.sys_ms: Dict[str, float] = {}
+        self.faults: Dict[str, int] = {}
 
     def stage(self, label: str) -> _Stage:
-        return _Stage(label, self.cpu_ms)
+        return _Stage(label, self.cpu_ms, self.sys_ms, self.faults)
 
     def _hooks(self, label: str) -> Tuple[Callable, Callable]:
         def enter(module, args):
@@ -135,15 +152,17 @@ class _Stages:
         self.undo = []
 
 
-def _profile_once(run: Callable[[_Stages], None], stages: _Stages) -> Tuple[Dict[str, Tuple[float, float, int]], Dict[Tuple[str, str], float]]:
-    """One profiled call: ``{stage: (wall ms, CPU ms, calls)}`` and ``{(op, input shapes): self ms}``."""
+def _profile_once(run: Callable[[_Stages], None], stages: _Stages) -> Tuple[Dict[str, Tuple], Dict[Tuple[str, str], float]]:
+    """One profiled call: ``{stage: (wall ms, CPU ms, calls, kernel ms, minor faults)}`` and
+    ``{(op, input shapes): self ms}``."""
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         with stages.stage(_TOTAL):
             run(stages)
     result = {}
     for event in prof.key_averages():
         if event.key in _ORDER:
-            result[event.key] = (event.cpu_time_total / 1e3, stages.cpu_ms[event.key], event.count)
+            key = event.key
+            result[key] = (event.cpu_time_total / 1e3, stages.cpu_ms[key], event.count, stages.sys_ms[key], stages.faults[key])
     ops = {}
     for event in prof.key_averages(group_by_input_shape=True):
         if event.key.startswith("aten::") and event.self_cpu_time_total > 0:
@@ -194,11 +213,13 @@ def main(argv=None) -> Dict:
                 ops[name][key].append(value)
 
     def median_stage(name, key):
-        """(wall ms, CPU ms, calls) of a stage, medians over rounds; Nones where the model has no such stage."""
+        """(wall ms, CPU ms, calls, kernel ms, minor faults) of a stage, medians over rounds; Nones
+        where the model has no such stage."""
         values = stages[name].get(key)
         if not values:
-            return None, None, 0
-        return statistics.median(v[0] for v in values), statistics.median(v[1] for v in values), values[0][2]
+            return None, None, 0, None, None
+        median = lambda index: statistics.median(v[index] for v in values)  # noqa: E731
+        return median(0), median(1), values[0][2], median(3), median(4)
 
     print(f"input {width}x{height}, {args.arch}-FPN, K = {args.detections}, rpn_nms_thresh={args.rpn_nms_thresh}, "
           f"Uni6D channels {models['uni6d'].channels.describe()}, {args.rounds} profiled rounds each (medians); "
@@ -209,18 +230,29 @@ def main(argv=None) -> Dict:
     cell = lambda v: f"{v:>9.1f}" if v is not None else f"{'-':>9}"  # noqa: E731
     minus = lambda a, b: a - (b or 0.0) if a is not None else None  # noqa: E731
     for key in _ORDER:
-        stock_wall, stock_cpu, stock_calls = median_stage("stock", key)
-        uni6d_wall, uni6d_cpu, uni6d_calls = median_stage("uni6d", key)
+        stock_wall, stock_cpu, stock_calls, stock_sys, stock_faults = median_stage("stock", key)
+        uni6d_wall, uni6d_cpu, uni6d_calls, uni6d_sys, uni6d_faults = median_stage("uni6d", key)
         wall_diff, cpu_diff = minus(uni6d_wall, stock_wall), minus(uni6d_cpu, stock_cpu)
         calls = f"{stock_calls}/{uni6d_calls}"
         rows.append({"stage": key.strip(), "stock_wall_ms": stock_wall, "uni6d_wall_ms": uni6d_wall,
                      "diff_wall_ms": wall_diff, "stock_cpu_ms": stock_cpu, "uni6d_cpu_ms": uni6d_cpu,
-                     "diff_cpu_ms": cpu_diff, "calls": calls})  # fmt: skip
+                     "diff_cpu_ms": cpu_diff, "calls": calls, "stock_sys_ms": stock_sys, "uni6d_sys_ms": uni6d_sys,
+                     "stock_minor_faults": stock_faults, "uni6d_minor_faults": uni6d_faults})  # fmt: skip
         print(f"{key:38}{cell(stock_wall)}{cell(uni6d_wall)}{cell(wall_diff)} |"
               f"{cell(stock_cpu)}{cell(uni6d_cpu)}{cell(cpu_diff)}{calls:>7}")
     total_stock, total_uni6d = median_stage("stock", _TOTAL), median_stage("uni6d", _TOTAL)
     print(f"ratio Uni6D / stock with the profiler on: wall {total_uni6d[0] / total_stock[0]:.3f}, "
           f"CPU {total_uni6d[1] / total_stock[1]:.3f}")
+
+    print("of that CPU time, the kernel's (page faults, mapping and unmapping memory), and the minor page faults:")
+    print(f"{'stage':38}{'stock':>9}{'Uni6D':>9}{'diff':>9} |{'stock':>9}{'Uni6D':>9}{'diff':>9}")
+    print(f"{'':38}{'kernel CPU ms':>27} |{'minor page faults':>27}")
+    count = lambda v: f"{v:>9.0f}" if v is not None else f"{'-':>9}"  # noqa: E731
+    for row, key in zip(rows, _ORDER):
+        stock_sys, uni6d_sys = row["stock_sys_ms"], row["uni6d_sys_ms"]
+        stock_faults, uni6d_faults = row["stock_minor_faults"], row["uni6d_minor_faults"]
+        print(f"{key:38}{cell(stock_sys)}{cell(uni6d_sys)}{cell(minus(uni6d_sys, stock_sys))} |"
+              f"{count(stock_faults)}{count(uni6d_faults)}{count(minus(uni6d_faults, stock_faults))}")
 
     median_ops = {name: {k: statistics.median(v) for k, v in ops[name].items()} for name in runs}
     keys = set(median_ops["stock"]) | set(median_ops["uni6d"])

@@ -66,10 +66,17 @@ def test_profile_inference_prints_each_stage_of_both_models(tmp_path, capsys):
     for stage in ("  network_input", "  RT head"):
         assert re.search(rf"^{re.escape(stage)} +- +{number} +{number} \| +- +{number} +{number} +0/1$", out, re.M), stage
     assert re.search(r"ratio Uni6D / stock with the profiler on: wall \d+\.\d{3}, CPU \d+\.\d{3}", out)
+    # the kernel's CPU time and the minor page faults of each stage, in a second table
+    kernel_table = out.split("minor page faults:")[1]
+    assert re.search(rf"^whole forward incl\. input +{number} +{number} +{number} \| +\d+ +\d+ +-?\d+$", kernel_table, re.M)
+    assert re.search(rf"^  network_input +- +{number} +{number} \| +- +\d+ +\d+$", kernel_table, re.M)
     saved = json.loads((tmp_path / "profile.json").read_text())
     assert saved == json.loads(json.dumps(result)) and len(saved["top_ops"]) == 4
     stages = {row["stage"]: row for row in saved["stages"]}
     assert stages["RT head"]["stock_cpu_ms"] is None and stages["RT head"]["uni6d_cpu_ms"] > 0
+    assert stages["RT head"]["stock_minor_faults"] is None and stages["RT head"]["uni6d_minor_faults"] >= 0
+    for row in (stages["whole forward incl. input"], stages["FPN"]):
+        assert 0 <= row["stock_sys_ms"] <= row["stock_cpu_ms"] + 1.0 and 0 <= row["uni6d_sys_ms"] <= row["uni6d_cpu_ms"] + 1.0
     whole = stages["whole forward incl. input"]
     assert whole["uni6d_cpu_ms"] >= stages["RoI heads (all)"]["uni6d_cpu_ms"] > 0
 
