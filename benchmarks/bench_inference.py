@@ -82,10 +82,10 @@ class _TimedNetworkInput:
         self.original = uni6d_transform.network_input
         self.seconds = 0.0
 
-    def __call__(self, frames, config):
+    def __call__(self, frames, config, **kwargs):
         synchronize(self.device)
         start = time.perf_counter()
-        out = self.original(frames, config)
+        out = self.original(frames, config, **kwargs)
         synchronize(self.device)
         self.seconds += time.perf_counter() - start
         return out
