@@ -340,7 +340,7 @@ def frame_points(frames: Tensor) -> Tensor:
 
 
 def network_input(frames: Tensor, config: ChannelConfig, *, normalized: bool = False) -> Tensor:
-    """Derive the configured network channels from frames.
+    """Derive the configured network channels from frames, unnormalised unless ``normalized``.
 
     Runs on the frames' device, so PE and normals cost GPU time when the model is on a GPU.
 
