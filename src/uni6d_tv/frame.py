@@ -339,20 +339,33 @@ def frame_points(frames: Tensor) -> Tensor:
     return torch.cat((frames[..., FRAME_LAYOUT.xy, :, :], frames[..., FRAME_LAYOUT.depth : FRAME_LAYOUT.depth + 1, :, :]), dim=-3)
 
 
-def network_input(frames: Tensor, config: ChannelConfig) -> Tensor:
-    """Derive the configured network channels (unnormalised) from frames.
+def network_input(frames: Tensor, config: ChannelConfig, *, normalized: bool = False) -> Tensor:
+    """Derive the configured network channels from frames, unnormalised unless ``normalized``.
 
     Runs on the frames' device, so PE and normals cost GPU time when the model is on a GPU.
 
     Args:
         frames (Tensor): ``[..., 8, H, W]`` frames (see ``FRAME_LAYOUT``).
         config (ChannelConfig): the channels to produce.
+        normalized (bool): each channel as ``(value - mean) / std`` with ``config.image_mean`` /
+            ``config.image_std``, as the model's transform feeds them to the network. Each group of
+            channels is normalised before the groups are concatenated, so the result is written
+            once; groups of mean 0 and std 1 (PE, normals) are left as they are.
 
     Returns:
         Tensor: ``[..., config.num_channels, H, W]`` in the order of ``config.names``.
     """
     _check_frame(frames)
-    return torch.cat([group.produce(frames, config) for group in config._groups()], dim=-3)
+    groups = []
+    for group in config._groups():
+        values = group.produce(frames, config)
+        mean, std = group.mean(config), group.std(config)
+        if normalized and any((m, s) != (0.0, 1.0) for m, s in zip(mean, std)):
+            mean = torch.as_tensor(mean, dtype=values.dtype, device=values.device)[:, None, None]
+            std = torch.as_tensor(std, dtype=values.dtype, device=values.device)[:, None, None]
+            values = values.sub(mean).div_(std)
+        groups.append(values)
+    return torch.cat(groups, dim=-3)
 
 
 # --- encode_rgbd -------------------------------------------------------------------------------
@@ -422,8 +435,8 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, ma
             "for millimetre PNGs, 1/10000 for YCB-Video) or convert to metres first"
         )
     depth = depth.to(torch.float32)
-    non_finite = ~torch.isfinite(depth)
-    if non_finite.any():
+    if not torch.isfinite(depth).all():
+        non_finite = ~torch.isfinite(depth)
         warnings.warn(
             f"depth has {int(non_finite.sum())} NaN/inf pixels; they are treated as missing (0)",
             stacklevel=3,
@@ -431,10 +444,12 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, ma
         depth = torch.where(non_finite, torch.zeros_like(depth), depth)
     if (depth < 0).any():
         raise ValueError(f"depth must be non-negative metres, got minimum {depth.min().item():.4g}")
-    measured = depth[depth > 0]
-    if measured.numel() == 0:
+    measured = depth > 0
+    if not measured.any():
         raise ValueError("depth has no valid pixel (all zero, NaN or inf): expected metric depth > 0 somewhere")
-    median = measured.median().item()
+    # the median of the measured pixels, with missing ones NaN: nanmedian skips them, and no
+    # copy of the measured values is gathered first
+    median = depth.masked_fill(~measured, float("nan")).nanmedian().item()
     if median > max_depth:
         raise ValueError(
             f"depth median {median:.4g} is beyond max_depth={max_depth} m: it looks like millimetres "
@@ -531,6 +546,10 @@ def encode_rgbd(
     height, width = depth.shape
     _check_plausible_intrinsics(K, height, width)
     u, v = pixel_grid(height, width, dtype=torch.float64, device=depth.device)
-    xyz = backproject(depth.to(torch.float64), u, v, K).to(torch.float32)
-    frame = torch.cat((rgb, depth[None], u[None].float(), v[None].float(), xyz[:2]), dim=0)
+    # u is the same down each column and v along each row, so backproject takes one row of u and
+    # one column of v: broadcast, they give the same values with fewer operations on whole planes
+    u, v = u[:1], v[:, :1]
+    xy = backproject(depth.to(torch.float64), u, v, K)[:2].to(torch.float32)
+    plane = (1, height, width)
+    frame = torch.cat((rgb, depth[None], u.float().expand(plane), v.float().expand(plane), xy), dim=0)
     return RGBDFrame(frame)
