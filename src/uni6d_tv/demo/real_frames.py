@@ -82,17 +82,18 @@ class RealFrames:
         scenes = sorted({scene for scene, _, _ in self.frames})
         return f"{len(self.frames)} real frames of {len(scenes)} scenes of {self.root} ({kind} {self.image_set})"
 
-    def objects(self, *, texture: str = "gradient") -> List[SynthObject]:
+    def objects(self, *, texture: str = "gradient", own_appearance: bool = True) -> List[SynthObject]:
         """The meshes of the objects the frames show, with their own texture or vertex colours,
         under their dataset ids (YCB-Video class ids, BOP object ids).
 
         Args:
             texture (str): what meshes without their own appearance are painted with
                 (:data:`~uni6d_tv.synth.objects.TEXTURES`).
+            own_appearance (bool): False paints every mesh with ``texture``.
         """
         return load_models_dir(
             self.models_dir, texture_size=_TEXTURE_SIZE, obj_ids=sorted(self.names), texture=texture,
-            class_names=self.class_names or None,
+            class_names=self.class_names or None, own_appearance=own_appearance,
         )  # fmt: skip
 
 

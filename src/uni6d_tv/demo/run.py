@@ -35,7 +35,6 @@ from ..engine.recipe import train_recipe
 from ..frame import ChannelConfig
 from ..metrics.bop import BOP_TARGETS_NAME
 from ..synth.generate import generate_dataset
-from ..synth.realism import Realism
 from ..synth.scene import SceneConfig
 from ..synth.sensor import DepthNoise
 from .baseline import MeanPoseBaseline
@@ -168,13 +167,14 @@ def run_demo(
 
     # 1. data: one synthesis run; image i comes from its own seeded generator, so the training
     # scene (the first num_train images) and the test scenes after it never share an image
-    scene_config = SceneConfig(objects_per_image=data.objects_per_image, background=data.background)
-    depth_noise = DepthNoise()
+    scene_config = SceneConfig(objects_per_image=data.objects_per_image, background=data.background, realism=data.realism)
+    depth_noise = DepthNoise.preset(data.depth_sensor)
     if real is None:
         objects, source = demo_objects(data.objects, data.pattern_cycles, data.texture)
     else:
-        objects, scene_config, depth_noise = _real_scenes(real, data, scene_config)
-        source = f"the objects of {real.root}, with their textures and camera, in realistic scenes"
+        objects = real.objects(texture=data.texture, own_appearance=data.own_appearance)
+        scene_config = replace(scene_config, intrinsics=real.camera.resized(*data.image_size).K)
+        source = _real_source(real, data)
     _log(f"[1/4] synthesising {data.num_train} + {data.num_test} images of {len(objects)} objects "
          f"({source}) at {width}x{height} with {data.workers} processes", progress)  # fmt: skip
     generate_dataset(
@@ -267,9 +267,8 @@ def run_demo(
     return result
 
 
-def _real_scenes(real: RealFrames, data: DemoData, scene_config: SceneConfig):
-    """The real frames' objects, and realistic scenes of them seen by the frames' camera at the
-    demo's image size with the depth sensor fitted to real frames."""
-    camera = real.camera.resized(*data.image_size)
-    scene_config = replace(scene_config, intrinsics=camera.K, realism=Realism())
-    return real.objects(texture=data.texture), scene_config, DepthNoise.structured_light()
+def _real_source(real: RealFrames, data: DemoData) -> str:
+    """What the training scenes of ``real``'s objects are, for the log and the report."""
+    appearance = "their textures" if data.own_appearance else f"{data.texture} paint"
+    scenes = "realistic scenes" if data.realism is not None else "plain scenes"
+    return f"the objects of {real.root}, with {appearance} and camera, in {scenes}, {data.depth_sensor} depth"

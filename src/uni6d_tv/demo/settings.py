@@ -9,6 +9,8 @@ from typing import Any, Dict, Mapping, Optional, Tuple
 from ..engine.config import TrainConfig
 from ..engine.model_spec import ModelSpec
 from ..engine.recipe import ModelArgs, Recipe
+from ..synth.realism import Realism
+from ..synth.sensor import DEPTH_SENSORS
 
 __all__ = ["DEMO_OBJECTS", "DemoData", "DemoSettings"]
 
@@ -35,6 +37,14 @@ class DemoData:
             two-tone pattern) (:data:`~uni6d_tv.synth.objects.TEXTURES`).
         background (str): the scenes' background, a key of
             :data:`~uni6d_tv.synth.shading.BACKGROUNDS`.
+        realism (Realism, optional): the scenes' lights, highlights, distractors, resting poses
+            and camera effects (:class:`~uni6d_tv.synth.realism.Realism`; a mapping of its
+            fields is read as one); None: one light, Lambert shading, objects on a face of their
+            bounding box.
+        depth_sensor (str): the depth sensor model, a name of
+            :data:`~uni6d_tv.synth.sensor.DEPTH_SENSORS` (:meth:`~uni6d_tv.synth.sensor.DepthNoise.preset`).
+        own_appearance (bool): render a mesh's own texture or vertex colours (the real frames'
+            objects); False paints every mesh with ``texture``.
         eval_points (int): points per object the metrics evaluate ADD / ADD-S on.
         num_overlays (int): test images drawn as overlay PNGs (and as many real frames).
         num_real (int): with ``--real-frames``, the most real frames evaluated, evenly spread
@@ -51,6 +61,9 @@ class DemoData:
     pattern_cycles: Optional[float] = None
     texture: str = "gradient"
     background: str = "desaturated"
+    realism: Optional[Realism] = None
+    depth_sensor: str = "simple"
+    own_appearance: bool = True
     eval_points: int = 1000
     num_overlays: int = 6
     num_real: int = 60
@@ -59,6 +72,15 @@ class DemoData:
     def __post_init__(self):
         for name in ("image_size", "objects_per_image", "objects"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
+        if isinstance(self.realism, Mapping):  # as to_dict writes it
+            ranges = {k: tuple(v) if isinstance(v, list) else v for k, v in self.realism.items()}
+            object.__setattr__(self, "realism", Realism(**ranges))
+        if self.realism is not None and not isinstance(self.realism, Realism):
+            raise TypeError(f"DemoData.realism must be a Realism, its fields or None, got {type(self.realism).__name__}")
+        if self.depth_sensor not in DEPTH_SENSORS:
+            raise ValueError(f"DemoData.depth_sensor must be one of {list(DEPTH_SENSORS)}, got {self.depth_sensor!r}")
+        if not isinstance(self.own_appearance, bool):
+            raise TypeError(f"DemoData.own_appearance must be True or False, got {self.own_appearance!r}")
         for name in ("num_train", "num_test", "eval_points", "num_real"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -168,7 +190,8 @@ class DemoSettings(Recipe):
         (their objects are smaller in the image than the demo's), 240 training images, 16 epochs,
         60 real frames: sized for a run of about the full demo's length, a target not yet measured."""
         data = DemoData(image_size=(256, 192), num_train=240, num_test=40, objects_per_image=(3, 6),
-                        background="surfaces", num_real=60)  # fmt: skip
+                        background="surfaces", realism=Realism(), depth_sensor="structured_light",
+                        num_real=60)  # fmt: skip
         return cls(train=_demo_train(16, 12), data=data)
 
     @classmethod

@@ -405,6 +405,7 @@ def load_models_dir(
     symmetric_names: Collection[str] = YCBV_SYMMETRIC_NAMES,
     pattern_cycles: float = PATTERN_CYCLES,
     texture: str = "pattern",
+    own_appearance: bool = True,
 ) -> List[SynthObject]:
     """Load a folder of meshes as objects.
 
@@ -430,6 +431,8 @@ def load_models_dir(
         pattern_cycles (float): periods of the procedural pattern over each object's size.
         texture (str): what meshes without a texture or vertex colours are painted with, one
             of :data:`TEXTURES`.
+        own_appearance (bool): keep a mesh's own texture or vertex colours; False paints every
+            mesh with ``texture`` (to measure what the real appearance is worth).
 
     Returns:
         list[SynthObject]: textured meshes keep their texture, meshes with vertex colours
@@ -474,7 +477,9 @@ def load_models_dir(
     for obj_id, name, path, mesh, image in meshes:
         geometry = _bare(mesh)
         geometry.apply_scale(scale)
-        appearance = _file_appearance(mesh, image, path) or _painted(geometry, obj_id, texture, pattern_cycles)
+        appearance = (own_appearance and _file_appearance(mesh, image, path)) or _painted(
+            geometry, obj_id, texture, pattern_cycles
+        )
         if not is_bop and name in symmetric_names:
             symmetries[obj_id] = _symmetries_of(geometry, name)
         objects.append(SynthObject(obj_id, name, geometry, appearance, symmetries.get(obj_id, {})))

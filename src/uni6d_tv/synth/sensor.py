@@ -35,7 +35,10 @@ import torch
 
 from ..geometry import depth_normals
 
-__all__ = ["DepthNoise"]
+__all__ = ["DEPTH_SENSORS", "DepthNoise"]
+
+#: The names :meth:`DepthNoise.preset` knows.
+DEPTH_SENSORS = ("structured_light", "simple", "none")
 
 # the added effects and the parameters that only matter with them: an effect that is off is
 # left out of settings(), so the record of a run without them reads as before they existed
@@ -101,6 +104,19 @@ class DepthNoise:
             raise ValueError(
                 f"grazing_dropout {self.grazing_dropout} needs a positive grazing_cos, got {self.grazing_cos}"
             )
+
+    @classmethod
+    def preset(cls, name: str) -> "DepthNoise":
+        """The sensor model named ``name``, one of :data:`DEPTH_SENSORS`: ``"structured_light"``
+        (:meth:`structured_light`), ``"simple"`` (the defaults: noise growing with depth and
+        dropouts at depth edges only) or ``"none"`` (:meth:`none`).
+
+        Raises:
+            ValueError: for another name.
+        """
+        if name not in DEPTH_SENSORS:
+            raise ValueError(f"depth sensor must be one of {list(DEPTH_SENSORS)}, got {name!r}")
+        return {"structured_light": cls.structured_light, "simple": cls, "none": cls.none}[name]()
 
     @classmethod
     def none(cls, max_depth: float = 4.0) -> "DepthNoise":
