@@ -188,7 +188,7 @@ class DemoSettings(Recipe):
     def real(cls) -> "DemoSettings":
         """``uni6d demo --real-frames``: realistic scenes of the real frames' objects at 256x192
         (their objects are smaller in the image than the demo's), 240 training images, 16 epochs,
-        60 real frames: sized for a run of about the full demo's length, a target not yet measured."""
+        60 real frames, with every realism element: sized for a budget of 30 minutes on 2 cores."""
         data = DemoData(image_size=(256, 192), num_train=240, num_test=40, objects_per_image=(3, 6),
                         background="surfaces", realism=Realism(), depth_sensor="structured_light",
                         num_real=60)  # fmt: skip
