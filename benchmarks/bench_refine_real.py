@@ -9,9 +9,9 @@ floor of the other rows.
 
 - ``refine_on_depth``: :func:`uni6d_tv.pose.refine_on_depth` (what the model's ``*+icp``
   sources run), on the instance's box and its ground-truth mask as the mask probabilities;
-- ``+ axis turns``: the same with ``axis_turns=(20.0,)`` and ``free_space_weight=1.0``
-  (starts turned 20° both ways about each principal axis of the model points, chosen by a
-  score that also counts the space the camera saw through where the pose puts the object);
+- ``without retry``: the same with ``axis_turns=()``, without the retry of the fits that put
+  the object where the camera saw through (from themselves turned 20° both ways about each
+  principal axis of the model points);
 - ``grid path``: the model's former path (before the refinement on full-resolution depth),
   ICP on the box's 14x14 RoI grid (nearest pixel), normals on that grid, 10 iterations, keep 0.9;
 - ``naive ICP``: plain trimmed point-to-point ICP of 2000 random masked depth pixels, 30
@@ -54,10 +54,7 @@ from uni6d_tv.pose import icp, refine_on_depth, sample_roi_grid  # noqa: E402
 
 SHARED_YCBV = REPO_ROOT.parent / "shared" / "data" / "ycbv"
 STARTS = ((0.0, 0.0), (10.0, 0.02), (20.0, 0.05))
-METHODS = ("refine_on_depth", "+ axis turns", "grid path", "naive ICP")
-# the multi-start of "+ axis turns": starts turned 20 degrees both ways about each principal axis,
-# chosen with the free-space term
-AXIS_TURNS = dict(axis_turns=(20.0,), free_space_weight=1.0)
+METHODS = ("refine_on_depth", "without retry", "grid path", "naive ICP")
 
 
 def axis_angle(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -167,10 +164,10 @@ def main(argv=None) -> None:
                         torch.zeros(len(labels), dtype=torch.int64, device=device), R0.to(device), t0.to(device),
                         **options,
                     ),
-                    "+ axis turns": lambda: refine_on_depth(
+                    "without retry": lambda: refine_on_depth(
                         model.to(device), points.to(device), mask_probs.to(device), boxes.to(device),
                         torch.zeros(len(labels), dtype=torch.int64, device=device), R0.to(device), t0.to(device),
-                        **options, **AXIS_TURNS,
+                        **options, axis_turns=(),
                     ),
                     "grid path": lambda: grid_path(model, points, mask_probs, boxes, R0, t0),
                     "naive ICP": lambda: naive_icp(model, points, masks, R0, t0, pixel_generator),

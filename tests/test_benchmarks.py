@@ -225,10 +225,10 @@ def test_bench_refine_real_prints_every_start_and_method(capsys, tmp_path):
     out = capsys.readouterr().out
     assert out.startswith("command: ") and "share under 1 cm per object:" in out
     for start in ("0° / 0 cm", "10° / 2 cm", "20° / 5 cm"):
-        for method in ("refine_on_depth", "\\+ axis turns", "grid path", "naive ICP"):
+        for method in ("refine_on_depth", "without retry", "grid path", "naive ICP"):
             assert re.search(rf"^\| {start} \| {method} \| \d+\.\d\d cm \| \d+ % \| \d+ % \| \d+\.\d \|$", out, re.M), (start, method)
     # the same rows as data
     rows = json.loads((tmp_path / "rows.json").read_text())["rows"]
-    assert len(rows) == 12 and {r["method"] for r in rows} == {"refine_on_depth", "+ axis turns", "grid path", "naive ICP"}
+    assert len(rows) == 12 and {r["method"] for r in rows} == {"refine_on_depth", "without retry", "grid path", "naive ICP"}
     first = rows[0]
     assert f"| 0° / 0 cm | {first['method']} | {first['median_cm']:.2f} cm | {100 * first['under_1cm']:.0f} % |" in out

@@ -147,7 +147,7 @@ def test_a_plane_is_recovered_up_to_its_slide():
     assert abs(float(normal_true @ (fit.translations[0].double() - t_true[0]))) < 0.0005
 
 
-def test_axis_turns_and_free_space_leave_a_cylinder_s_axis_and_centre_exact():
+def test_the_retry_leaves_a_cylinder_s_axis_and_centre_exact():
     # a plain cylinder looks the same turned about its axis: whichever start wins, its axis and
     # centre must be the true ones
     R_true = turn((1, 0.3, 0.2), 60)[None]
@@ -155,9 +155,7 @@ def test_axis_turns_and_free_space_leave_a_cylinder_s_axis_and_centre_exact():
     points, boxes, mask_probs, _ = render_scene([CYLINDER], R_true.numpy(), t_true.numpy())
     model = surface_points(CYLINDER)[None]
     R0, t0 = starts(R_true.float(), t_true.float(), 10, 0.02)
-    fit = refine_on_depth(
-        model, points, mask_probs, boxes, torch.zeros(1, dtype=torch.int64), R0, t0, axis_turns=(20.0,), free_space_weight=1.0
-    )
+    fit = refine_on_depth(model, points, mask_probs, boxes, torch.zeros(1, dtype=torch.int64), R0, t0, retry_above=0.0)
     assert fit.valid.all()
     axis, axis_true = fit.rotations[0, :, 2].double(), R_true[0, :, 2]
     assert math.degrees(math.acos(min(1.0, abs(float(axis @ axis_true))))) < 0.5
@@ -192,7 +190,22 @@ def test_noise_holes_and_an_occluder_inside_the_box_are_tolerated(box_scene):
     assert (add(model[0], fit.rotations, fit.translations, R_true, t_true) < 0.003).all()
 
 
-@pytest.mark.parametrize("options", [{}, dict(axis_turns=(20.0,), free_space_weight=1.0)])
+def test_a_fit_that_explains_the_depth_is_not_retried(box_scene):
+    points, boxes, mask_probs, _, R_true, t_true = box_scene
+    model = surface_points(BOX).expand(2, -1, -1)
+    R0, t0 = starts(R_true, t_true, 10, 0.02)
+    index = torch.zeros(2, dtype=torch.int64)
+    plain = refine_on_depth(model, points, mask_probs, boxes, index, R0, t0, axis_turns=())
+    gated = refine_on_depth(model, points, mask_probs, boxes, index, R0, t0)
+    forced = refine_on_depth(model, points, mask_probs, boxes, index, R0, t0, retry_above=0.0, axis_turn_margin=0.0)
+    torch.testing.assert_close(gated.rotations, plain.rotations, atol=0, rtol=0)
+    torch.testing.assert_close(gated.translations, plain.translations, atol=0, rtol=0)
+    # the retry, forced, runs and still lands on the box (its turned starts lose or agree)
+    assert not torch.equal(forced.rotations, plain.rotations)
+    assert (add(model[0], forced.rotations, forced.translations, R_true, t_true) < 0.001).all()
+
+
+@pytest.mark.parametrize("options", [{}, dict(retry_above=0.0)])
 def test_batched_results_equal_per_detection_results(box_scene, options):
     points, boxes, mask_probs, _, R_true, t_true = box_scene
     model = surface_points(BOX).expand(2, -1, -1)
@@ -308,6 +321,7 @@ def test_too_few_pixels_keep_the_start_and_are_not_valid(box_scene):
         (dict(turns="scaled"), "turns"),
         (dict(axis_turns=(200.0,)), "axis_turns must be angles"),
         (dict(free_space_weight=-1.0), "free_space_weight must be finite"),
+        (dict(retry_above=float("nan")), "retry_above must be finite"),
         (dict(model_points="mm"), None),
     ],
 )
@@ -330,7 +344,7 @@ def test_bad_inputs_are_refused_with_a_clear_error(box_scene, change, message):
         args[key] = torch.tensor([0, 3])
     elif how == "scaled":
         options["turns"] = 2 * torch.eye(3)[None]
-    elif key in ("axis_turns", "free_space_weight"):
+    elif key in ("axis_turns", "free_space_weight", "retry_above"):
         options[key] = how
     elif how == "mm":
         args[key] = args[key] * float("inf")
@@ -345,9 +359,11 @@ def _mask_box(mask):
 
 
 @pytest.mark.skipif(not (SHARED_YCBV / "real_video").is_dir(), reason="needs ../shared/data/ycbv/real_video (reference data)")
-def test_perturbed_poses_are_refined_on_real_ycbv_frames():
-    """Real sensor depth (noise, holes, mixed pixels, occluders): poses 10 deg / 2 cm off come
-    back within 1 cm for most instances, and closer than they started for most."""
+@pytest.mark.parametrize("degrees, metres, median, under_1cm", [(10, 0.02, 0.005, 0.85), (20, 0.05, 0.005, 0.8)])
+def test_perturbed_poses_are_refined_on_real_ycbv_frames(degrees, metres, median, under_1cm):
+    """Real sensor depth (noise, holes, mixed pixels, occluders): poses 10 deg / 2 cm and
+    20 deg / 5 cm off come back within 1 cm for most instances, and closer than they started
+    for most (from 20 deg only with the retry: 62 % under 1 cm here without it)."""
     from uni6d_tv.datasets import YCBV_SYMMETRIC_IDS, YCBVideoDataset
     from uni6d_tv.metrics import add_or_add_s_error
 
@@ -363,8 +379,8 @@ def test_perturbed_poses_are_refined_on_real_ycbv_frames():
             mask_probs = project_masks_on_boxes(masks.float(), boxes, torch.arange(len(labels)), 28)
             R_true, t_true = target["rotations"], target["translations"]
             axis = torch.nn.functional.normalize(torch.randn(len(labels), 3, generator=g), dim=-1)
-            R0 = torch.stack([turn(a.tolist(), 10).float() for a in axis]) @ R_true
-            t0 = t_true + 0.02 * torch.nn.functional.normalize(torch.randn(len(labels), 3, generator=g), dim=-1)
+            R0 = torch.stack([turn(a.tolist(), degrees).float() for a in axis]) @ R_true
+            t0 = t_true + metres * torch.nn.functional.normalize(torch.randn(len(labels), 3, generator=g), dim=-1)
             points = frame_points(frame.as_subclass(torch.Tensor))[None]
             index_k = torch.zeros(len(labels), dtype=torch.int64)
             fit = refine_on_depth(model_points[labels], points, mask_probs, boxes, index_k, R0, t0)
@@ -375,6 +391,6 @@ def test_perturbed_poses_are_refined_on_real_ycbv_frames():
                 starts_error.append(float(add_or_add_s_error(R0[one], t0[one], R_true[one], t_true[one], pts, symmetric)))
     errors, starts_error = np.array(errors), np.array(starts_error)
     assert len(errors) == 21
-    assert np.median(errors) < 0.006
-    assert np.mean(errors < 0.01) >= 0.7
+    assert np.median(errors) < median
+    assert np.mean(errors < 0.01) >= under_1cm
     assert (errors < starts_error).mean() >= 0.75

@@ -66,7 +66,8 @@ MASK_THRESHOLD = 0.5
 IRLS_ITERATIONS = 10
 IRLS_SCALE_M = 0.005
 # auto's search and score: a few coarse steps from each quarter turn, and a small weight on the
-# abc correspondences, which tell apart the rotations under which a shape's depth looks the same
+# abc correspondences, which tell apart the rotations under which a shape's depth looks the same;
+# the search leaves out the refinement's retry, which its ``*+icp`` candidates have run already
 _SEARCH_COARSE_ITERATIONS = 5
 _CORRESPONDENCE_WEIGHT = 0.1
 _SCORE_KEEP = 0.9
@@ -255,7 +256,7 @@ class AutoSource(PoseSource):
             abc.rotations, abc.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
             turns=cube_rotations(dtype=abc.rotations.dtype, device=abc.rotations.device), recentre=False,
             coarse_iterations=_SEARCH_COARSE_ITERATIONS, correspondences=inputs.correspondences,
-            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed,
+            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed, axis_turns=(),
         )  # fmt: skip
         poses = [(e.rotations, e.translations) for e in (estimates[s] for s in self.starts_from)]
         poses.append((searched.rotations, searched.translations))

@@ -210,6 +210,96 @@ def _start_score(
     return score
 
 
+class _StartChoice(NamedTuple):
+    """How :func:`_refine_from_starts` chooses among a detection's starts: the score's terms
+    (see :func:`refine_on_depth`, 3.) and the handicap of the starts after the ``given`` first."""
+
+    correspondences: Optional[Correspondences]
+    correspondence_weight: float
+    camera_points: Tensor
+    image_index: Tensor
+    free_space_weight: float
+    turn_margin: float
+    given: int
+
+
+def _refine_from_starts(
+    model: Tensor,
+    observed: ObservedPoints,
+    R: Tensor,
+    t: Tensor,
+    valid: Tensor,
+    turns: Tensor,
+    *,
+    choice: _StartChoice,
+    recentre: bool,
+    coarse_points: int,
+    coarse_iterations: int,
+    iterations: int,
+    keep: float,
+    min_scale: float,
+    tolerance: Tuple[float, float],
+    point_weight: float,
+    fine_point_weight: float,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Steps 2-4 of :func:`refine_on_depth` from the poses ``R``, ``t`` ``[K, ...]`` turned by
+    each of ``turns`` ``[K, H, 3, 3]`` (object frame); returns the poses and which rows failed."""
+    num, starts = turns.shape[:2]
+    centroid = model.mean(dim=1)
+    placed_centroid = (R @ centroid[..., None])[..., 0] + t
+    R = (R[:, None] @ turns).flatten(0, 1)  # [K*H, 3, 3], detection-major
+    t = placed_centroid.repeat_interleave(starts, 0) - (R @ centroid.repeat_interleave(starts, 0)[..., None])[..., 0]
+    if recentre:
+        # each start twice: as it is, and moved onto the observed points, for occlusion and a
+        # truncated view shift the observed centroid and only the residual can tell which is right
+        model_h = model.repeat_interleave(starts, 0)
+        observed_h = ObservedPoints(*(x.repeat_interleave(starts, 0) for x in observed))
+        moved = _recentred(model_h, observed_h, R, t)
+        R = torch.stack((R.view(num, starts, 3, 3), R.view(num, starts, 3, 3)), dim=2).flatten(0, 2)
+        t = torch.stack((t.view(num, starts, 3), moved.view(num, starts, 3)), dim=2).flatten(0, 2)
+    hypotheses = R.shape[0] // num
+
+    def each(x):
+        return x if hypotheses == 1 else x.repeat_interleave(hypotheses, dim=0)
+
+    starts_observed = ObservedPoints(*(each(x) for x in observed))
+    starts_model = each(model)
+    failed = torch.zeros(num * hypotheses, dtype=torch.bool, device=R.device)
+    if coarse_iterations > 0:
+        coarse_observed = ObservedPoints(*(x[:, ::4] for x in starts_observed))
+        R, t, failed = _robust_icp(
+            _stride(starts_model, coarse_points), coarse_observed, R, t, each(valid), iterations=coarse_iterations,
+            keep=keep, min_scale=min_scale, tolerance=tolerance, point_weight=point_weight, visibility=_COARSE_VISIBILITY,
+        )  # fmt: skip
+    if hypotheses > 1:
+        correspondences = choice.correspondences
+        scores = _start_score(
+            starts_model, starts_observed, R, t, keep,
+            None if correspondences is None else Correspondences(*(each(x.to(R.dtype)) for x in correspondences)),
+            choice.correspondence_weight,
+        )  # fmt: skip
+        if choice.free_space_weight > 0:
+            scores = scores + choice.free_space_weight * _free_space_violation(
+                starts_model, R, t, choice.camera_points, each(choice.image_index), margin=min_scale
+            )
+        scores = scores.view(num, hypotheses)
+        scores = torch.where(failed.view(num, hypotheses), torch.full_like(scores, float("inf")), scores)
+        given = choice.given * hypotheses // starts
+        if given < hypotheses:
+            # a start turned about a principal axis must explain the depth clearly better than
+            # the given ones: about a true symmetry axis the depth cannot tell them apart, and the
+            # given pose is then the only evidence of the turn (scores below the depth noise
+            # tell nothing apart, hence the floor)
+            scores[:, given:] += choice.turn_margin * scores[:, :given].amin(dim=1, keepdim=True).clamp_min(min_scale)
+        best = scores.argmin(dim=1) + hypotheses * torch.arange(num, device=R.device)
+        R, t, failed = R[best], t[best], failed[best]
+    R, t, fine_failed = _robust_icp(
+        model, observed, R, t, valid & ~failed, iterations=iterations, keep=keep, min_scale=min_scale,
+        tolerance=tolerance, point_weight=fine_point_weight, visibility=_FINE_VISIBILITY,
+    )
+    return R, t, failed | fine_failed
+
+
 def refine_on_depth(
     model_points: Tensor,
     camera_points: Tensor,
@@ -222,9 +312,10 @@ def refine_on_depth(
     num_points: int = 1024,
     mask_threshold: float = 0.5,
     turns: Optional[Tensor] = None,
-    axis_turns: Sequence[float] = (),
+    axis_turns: Sequence[float] = (20.0,),
     axis_turn_margin: float = 0.1,
-    free_space_weight: float = 0.0,
+    retry_above: Optional[float] = None,
+    free_space_weight: float = 1.0,
     correspondences: Optional[Correspondences] = None,
     correspondence_weight: float = 0.0,
     recentre: bool = True,
@@ -247,22 +338,25 @@ def refine_on_depth(
        silhouettes) are dropped.
     2. **Starts**: the given pose, or with ``turns`` the given pose turned by each of them in
        the object frame (``R T_h``, the model's centroid kept where the given pose put it);
-       with ``axis_turns`` also turned by each of those angles both ways about each principal
-       axis of the model points (a near-symmetric object's free turn); with ``recentre`` each
-       start's translation first moves the visible model points'
+       with ``recentre`` each start's translation first moves the visible model points'
        centroid onto the observed points' (a coarse global step that takes out most of a
        translation error).
     3. **Coarse**: ``coarse_iterations`` ICP steps from every start on ``coarse_points`` model
        points and a quarter of the observed points; the start whose result leaves the
        smallest score is kept: the visible model's trimmed depth residual, plus
-       ``correspondence_weight`` times the residual of ``correspondences``, plus
-       ``free_space_weight`` times how far the observed depth lies behind the visible model
-       (space the camera saw through, where the pose puts the object; occluders in front cost
-       nothing). A start from ``axis_turns`` must score ``axis_turn_margin`` (a fraction of the
-       best given start's score, at least ``min_scale``) better: about a true symmetry axis
-       only the given pose knows the turn.
+       ``correspondence_weight`` times the residual of ``correspondences``.
     4. **Fine**: ICP on every model point and observed point until a step moves the pose less
        than ``tolerance``, at most ``iterations`` steps; each detection stops on its own.
+    5. **Retry**: a fit whose free-space violation (how far, on average over the model points
+       the camera would see, the observed depth lies behind them beyond ``min_scale``: space
+       the camera saw through where the pose puts the object; occluders in front cost nothing)
+       exceeds ``retry_above`` starts again, from itself and from itself turned by each of
+       ``axis_turns`` both ways about each principal axis of the model points (a
+       near-symmetric object's free turn, a local minimum of the residual), through 2-4; the
+       choice adds ``free_space_weight`` times the violation to the score, and a turned start
+       must score ``axis_turn_margin`` (a fraction of the first fit's score, at least
+       ``min_scale``) better: about a true symmetry axis only the first fit knows the turn.
+       Fits that explain the depth pay nothing for it.
 
     Every ICP step pairs each observed point with the nearest model point that the camera
     sees under the current pose (:func:`visible_model_points`), so back faces never match the
@@ -286,13 +380,14 @@ def refine_on_depth(
         mask_threshold (float): mask probability below which a pixel does not count.
         turns (Tensor, optional): ``[H, 3, 3]`` object-frame rotations to start from (e.g.
             :func:`cube_rotations`); default the given pose alone.
-        axis_turns (sequence of float): degrees in ``(0, 180)``; each adds six starts, turned
-            both ways about each principal axis of each detection's model points (e.g.
-            ``(20.0,)`` for starts that far off). Default none.
-        axis_turn_margin (float): ``>= 0``, the handicap of those starts, a fraction of the
-            best given start's score.
-        free_space_weight (float): ``>= 0``, the weight of the free-space term in the choice
-            among starts (metres per metre; 0, the default, leaves it out).
+        axis_turns (sequence of float): degrees in ``(0, 180)``, the retry's turns (step 5);
+            each adds six starts. ``()`` turns the retry off.
+        axis_turn_margin (float): ``>= 0``, the handicap of the turned starts, a fraction of
+            the first fit's score.
+        retry_above (float, optional): ``>= 0``, the free-space violation (metres) above which a
+            fit is retried; default ``min_scale`` (the depth noise); 0 retries every fit.
+        free_space_weight (float): ``>= 0``, the weight of the free-space violation in the
+            retry's choice (metres per metre).
         correspondences (Correspondences, optional): for the choice among starts.
         correspondence_weight (float): their residual's weight in that choice, ``>= 0``.
         recentre (bool): the coarse translation step of 2.
@@ -326,6 +421,8 @@ def refine_on_depth(
                         ("axis_turn_margin", axis_turn_margin)):  # fmt: skip
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{name} must be finite and >= 0, got {value}")
+    if retry_above is not None and not (math.isfinite(retry_above) and retry_above >= 0):
+        raise ValueError(f"retry_above must be finite and >= 0 (metres) or None, got {retry_above}")
     if not all(isinstance(a, (int, float)) and math.isfinite(a) and 0 < a < 180 for a in axis_turns):
         raise ValueError(f"axis_turns must be angles in (0, 180) degrees, got {axis_turns!r}")
     if turns is not None:
@@ -348,67 +445,40 @@ def refine_on_depth(
     # one dtype, the camera points'; each Gauss-Newton step solves in float64 all the same
     work = camera_points.dtype
     model = model_points.to(work)
-    R, t = rotations.to(work), translations.to(work)
+    R0, t0 = rotations.to(work), translations.to(work)
     if turns is None:
-        turns = torch.eye(3, dtype=R.dtype, device=R.device)[None]
-    given_turns = turns.shape[0]
-    turns = turns.to(R)[None].expand(num, -1, -1, -1)
-    if axis_turns:
-        turns = torch.cat((turns, _axis_turns(model, axis_turns)), dim=1)
-    starts = turns.shape[1]
-    centroid = model.mean(dim=1)
-    placed_centroid = (R @ centroid[..., None])[..., 0] + t
-    R = (R[:, None] @ turns).flatten(0, 1)  # [K*H, 3, 3], detection-major
-    t = placed_centroid.repeat_interleave(starts, 0) - (R @ centroid.repeat_interleave(starts, 0)[..., None])[..., 0]
+        turns = torch.eye(3, dtype=work, device=R0.device)[None]
     observed = _compact(observed)
-    if recentre:
-        # each start twice: as it is, and moved onto the observed points, for occlusion and a
-        # truncated view shift the observed centroid and only the residual can tell which is right
-        model_h = model.repeat_interleave(starts, 0)
-        observed_h = ObservedPoints(*(x.repeat_interleave(starts, 0) for x in observed))
-        moved = _recentred(model_h, observed_h, R, t)
-        R = torch.stack((R.view(num, starts, 3, 3), R.view(num, starts, 3, 3)), dim=2).flatten(0, 2)
-        t = torch.stack((t.view(num, starts, 3), moved.view(num, starts, 3)), dim=2).flatten(0, 2)
-    hypotheses = R.shape[0] // max(num, 1) if num else 1
-
-    def each(x):
-        return x if hypotheses == 1 else x.repeat_interleave(hypotheses, dim=0)
-
-    starts_observed = ObservedPoints(*(each(x) for x in observed))
-    starts_model = each(model)
-    failed = torch.zeros(num * hypotheses, dtype=torch.bool, device=R.device)
-    if coarse_iterations > 0:
-        coarse_observed = ObservedPoints(*(x[:, ::4] for x in starts_observed))
-        R, t, failed = _robust_icp(
-            _stride(starts_model, coarse_points), coarse_observed, R, t, each(valid), iterations=coarse_iterations,
-            keep=keep, min_scale=min_scale, tolerance=tolerance, point_weight=point_weight, visibility=_COARSE_VISIBILITY,
-        )  # fmt: skip
-    if hypotheses > 1:
-        scores = _start_score(
-            starts_model, starts_observed, R, t, keep,
-            None if correspondences is None else Correspondences(*(each(x.to(work)) for x in correspondences)),
-            correspondence_weight,
-        )  # fmt: skip
-        if free_space_weight > 0:
-            scores = scores + free_space_weight * _free_space_violation(
-                starts_model, R, t, camera_points, each(image_index), margin=min_scale
-            )
-        scores = scores.view(num, hypotheses)
-        scores = torch.where(failed.view(num, hypotheses), torch.full_like(scores, float("inf")), scores)
-        if axis_turns:
-            # a start turned about a principal axis must explain the depth clearly better than
-            # the given ones: about a true symmetry axis the depth cannot tell them apart, and the
-            # given pose is then the only evidence of the turn (scores below the depth noise
-            # tell nothing apart, hence the floor)
-            given = given_turns * hypotheses // starts
-            scores[:, given:] += axis_turn_margin * scores[:, :given].amin(dim=1, keepdim=True).clamp_min(min_scale)
-        best = scores.argmin(dim=1) + hypotheses * torch.arange(num, device=R.device)
-        R, t, failed = R[best], t[best], failed[best]
-    R, t, fine_failed = _robust_icp(
-        model, observed, R, t, valid & ~failed, iterations=iterations, keep=keep, min_scale=min_scale,
-        tolerance=tolerance, point_weight=fine_point_weight, visibility=_FINE_VISIBILITY,
-    )
-    valid = valid & ~failed & ~fine_failed
+    stages = dict(
+        recentre=recentre, coarse_points=coarse_points, coarse_iterations=coarse_iterations, iterations=iterations,
+        keep=keep, min_scale=min_scale, tolerance=tolerance, point_weight=point_weight, fine_point_weight=fine_point_weight,
+    )  # fmt: skip
+    R, t, failed = _refine_from_starts(
+        model, observed, R0, t0, valid, turns.to(R0)[None].expand(num, -1, -1, -1), **stages,
+        choice=_StartChoice(correspondences, correspondence_weight, camera_points, image_index, 0.0, 0.0, turns.shape[0]),
+    )  # fmt: skip
+    valid = valid & ~failed
+    if axis_turns:
+        # a fit that puts the object where the camera saw through, by more than the depth noise
+        # on average, is wrong whatever its residual (a near-symmetric object's free turn is a
+        # local minimum of the residual): only those start again, from themselves turned about
+        # each principal axis, so that the extra starts cost the detections that need them
+        retry_above = min_scale if retry_above is None else retry_above
+        violation = _free_space_violation(model, R, t, camera_points, image_index, margin=min_scale)
+        rows = torch.where(valid & (violation > retry_above))[0]
+        if rows.numel():
+            sub = ObservedPoints(*(x[rows] for x in observed))
+            eye = torch.eye(3, dtype=work, device=R.device).expand(rows.numel(), 1, 3, 3)
+            R_retry, t_retry, failed_retry = _refine_from_starts(
+                model[rows], sub, R[rows], t[rows], valid[rows], torch.cat((eye, _axis_turns(model[rows], axis_turns)), dim=1),
+                **stages, choice=_StartChoice(
+                    None if correspondences is None else Correspondences(*(x[rows] for x in correspondences)),
+                    correspondence_weight, camera_points, image_index[rows], free_space_weight, axis_turn_margin, 1,
+                ),
+            )  # fmt: skip
+            keep_retry = ~failed_retry
+            R[rows] = torch.where(keep_retry[:, None, None], R_retry, R[rows])
+            t[rows] = torch.where(keep_retry[:, None], t_retry, t[rows])
     R = torch.where(valid[:, None, None], R, rotations.to(work))
     t = torch.where(valid[:, None], t, translations.to(work))
     return RigidFit(R.to(dtype), t.to(translations.dtype), valid)
