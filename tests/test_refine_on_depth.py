@@ -254,6 +254,22 @@ def test_turns_and_correspondences_recover_a_quarter_turn(box_scene):
     assert (add(model[0], told.rotations, told.translations, R_true, t_true) < 0.01).all()
 
 
+def test_a_wide_search_scores_a_shortlist_and_keeps_the_full_search_s_answer(box_scene, monkeypatch):
+    from uni6d_tv.pose import depth_refinement
+
+    points, boxes, mask_probs, _, R_true, t_true = box_scene
+    model = surface_points(BOX).expand(2, -1, -1)
+    quarter = torch.stack([turn((1, 0, 0), 90), turn((0, 0, 1), -90)]).float()
+    R0 = turn((1, -1, 2), 10).float() @ R_true @ quarter
+    index = torch.zeros(2, dtype=torch.int64)
+    options = dict(turns=cube_rotations(), recentre=False, axis_turns=())
+    shortlisted = refine_on_depth(model, points, mask_probs, boxes, index, R0, t_true + 0.01, **options)
+    monkeypatch.setattr(depth_refinement, "_SHORTLIST", 24)  # every start scored on every point
+    full = refine_on_depth(model, points, mask_probs, boxes, index, R0, t_true + 0.01, **options)
+    torch.testing.assert_close(shortlisted.rotations, full.rotations, atol=1e-6, rtol=0)
+    torch.testing.assert_close(shortlisted.translations, full.translations, atol=1e-6, rtol=0)
+
+
 def test_mask_weights_are_torchvision_s_pasted_masks(box_scene):
     points, boxes, mask_probs, _ = box_scene[:4]
     g = torch.Generator().manual_seed(0)

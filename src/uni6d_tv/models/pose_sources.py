@@ -66,11 +66,14 @@ MASK_THRESHOLD = 0.5
 IRLS_ITERATIONS = 10
 IRLS_SCALE_M = 0.005
 # auto's search and score: a few coarse steps from each quarter turn, and a small weight on the
-# abc correspondences, which tell apart the rotations under which a shape's depth looks the same;
-# the search leaves out the refinement's retry, which its ``*+icp`` candidates have run already
+# abc correspondences, which tell apart the rotations under which a shape's depth looks the same
 _SEARCH_COARSE_ITERATIONS = 5
 _CORRESPONDENCE_WEIGHT = 0.1
 _SCORE_KEEP = 0.9
+# the refinement's retry of fits that put the object where the camera saw through is left out of
+# the ``*+icp`` sources: each retried detection costs several times a refinement, and on
+# benchmarks/bench_pose.py's random weights every detection is retried
+_REFINED_AXIS_TURNS = ()
 
 
 class PoseInputs(NamedTuple):
@@ -231,7 +234,7 @@ class RefinedSource(PoseSource):
         fit = refine_on_depth(
             inputs.model_points, inputs.camera_points, inputs.mask_probs, inputs.boxes, inputs.image_index,
             start.rotations, start.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
-            observed=inputs.observed,
+            observed=inputs.observed, axis_turns=_REFINED_AXIS_TURNS,
         )  # fmt: skip
         return PoseEstimate(fit.rotations, fit.translations, start.fallback | ~fit.valid)
 
@@ -256,7 +259,7 @@ class AutoSource(PoseSource):
             abc.rotations, abc.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
             turns=cube_rotations(dtype=abc.rotations.dtype, device=abc.rotations.device), recentre=False,
             coarse_iterations=_SEARCH_COARSE_ITERATIONS, correspondences=inputs.correspondences,
-            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed, axis_turns=(),
+            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed, axis_turns=_REFINED_AXIS_TURNS,
         )  # fmt: skip
         poses = [(e.rotations, e.translations) for e in (estimates[s] for s in self.starts_from)]
         poses.append((searched.rotations, searched.translations))

@@ -36,6 +36,9 @@ __all__ = ["Correspondences", "refine_on_depth"]
 _FREE_SPACE_CAP = 0.02
 _COARSE_VISIBILITY = dict(cells=8, depth_margin=0.15, max_slope=0.0)
 _FINE_VISIBILITY = dict(cells=16, depth_margin=0.05, max_slope=45.0)
+# a choice among more hypotheses than this scores them all on the coarse points first, and only
+# this many on every point
+_SHORTLIST = 4
 
 
 class Correspondences(NamedTuple):
@@ -210,6 +213,58 @@ def _start_score(
     return score
 
 
+def _coarse(observed: ObservedPoints) -> ObservedPoints:
+    """The observed points of the coarse stage: every 4th."""
+    return ObservedPoints(*(x[:, ::4] for x in observed))
+
+
+def _chosen_starts(
+    model: Tensor, observed: ObservedPoints, R: Tensor, t: Tensor, failed: Tensor, choice: "_StartChoice", each,
+    num: int, starts: int, keep: float, min_scale: float, coarse_points: int,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """Each detection's best-scoring hypothesis (``[K*H, ...]`` rows, detection-major) by
+    :func:`refine_on_depth`'s score. Beyond ``_SHORTLIST`` hypotheses, all are first scored on
+    the coarse stage's points, and only the best few (and the best given one, which sets the
+    turned starts' handicap) on every point: the full score is most of a wide search's cost."""
+    hypotheses = R.shape[0] // num
+    given = choice.given * hypotheses // starts
+    turned = torch.arange(hypotheses, device=R.device) >= given  # [H]
+    flat = torch.arange(num * hypotheses, device=R.device).view(num, hypotheses)
+
+    def scored(index: Tensor, model_h: Tensor, observed_h: ObservedPoints) -> Tensor:
+        correspondences = choice.correspondences
+        if correspondences is not None:
+            correspondences = Correspondences(*(each(x.to(R.dtype))[index] for x in correspondences))
+        score = _start_score(model_h, observed_h, R[index], t[index], keep, correspondences, choice.correspondence_weight)
+        if choice.free_space_weight > 0:
+            score = score + choice.free_space_weight * _free_space_violation(
+                model_h, R[index], t[index], choice.camera_points, each(choice.image_index)[index], margin=min_scale
+            )
+        return torch.where(failed[index], torch.full_like(score, float("inf")), score)
+
+    def handicapped(scores: Tensor, columns: Tensor) -> Tensor:
+        # a start turned about a principal axis must explain the depth clearly better than
+        # the given ones: about a true symmetry axis the depth cannot tell them apart, and the
+        # given pose is then the only evidence of the turn (scores below the depth noise
+        # tell nothing apart, hence the floor)
+        is_turned = turned[columns]
+        if not is_turned.any():
+            return scores
+        base = scores.masked_fill(is_turned, float("inf")).amin(dim=1, keepdim=True).clamp_min(min_scale)
+        return torch.where(is_turned, scores + choice.turn_margin * base, scores)
+
+    columns = torch.arange(hypotheses, device=R.device).expand(num, -1)
+    if hypotheses > _SHORTLIST:
+        cheap = handicapped(scored(flat.flatten(), _stride(model, coarse_points), _coarse(observed)).view(num, -1), columns)
+        best_given = cheap[:, :given].argmin(dim=1, keepdim=True)
+        columns = torch.cat((best_given, cheap.argsort(dim=1)[:, :_SHORTLIST]), dim=1)
+    index = flat.gather(1, columns)
+    rows = index.flatten()
+    scores = scored(rows, model[rows], ObservedPoints(*(x[rows] for x in observed))).view(num, -1)
+    best = index.gather(1, handicapped(scores, columns).argmin(dim=1, keepdim=True))[:, 0]
+    return R[best], t[best], failed[best]
+
+
 class _StartChoice(NamedTuple):
     """How :func:`_refine_from_starts` chooses among a detection's starts: the score's terms
     (see :func:`refine_on_depth`, 3.) and the handicap of the starts after the ``given`` first."""
@@ -266,33 +321,15 @@ def _refine_from_starts(
     starts_model = each(model)
     failed = torch.zeros(num * hypotheses, dtype=torch.bool, device=R.device)
     if coarse_iterations > 0:
-        coarse_observed = ObservedPoints(*(x[:, ::4] for x in starts_observed))
+        coarse_observed = _coarse(starts_observed)
         R, t, failed = _robust_icp(
             _stride(starts_model, coarse_points), coarse_observed, R, t, each(valid), iterations=coarse_iterations,
             keep=keep, min_scale=min_scale, tolerance=tolerance, point_weight=point_weight, visibility=_COARSE_VISIBILITY,
         )  # fmt: skip
     if hypotheses > 1:
-        correspondences = choice.correspondences
-        scores = _start_score(
-            starts_model, starts_observed, R, t, keep,
-            None if correspondences is None else Correspondences(*(each(x.to(R.dtype)) for x in correspondences)),
-            choice.correspondence_weight,
-        )  # fmt: skip
-        if choice.free_space_weight > 0:
-            scores = scores + choice.free_space_weight * _free_space_violation(
-                starts_model, R, t, choice.camera_points, each(choice.image_index), margin=min_scale
-            )
-        scores = scores.view(num, hypotheses)
-        scores = torch.where(failed.view(num, hypotheses), torch.full_like(scores, float("inf")), scores)
-        given = choice.given * hypotheses // starts
-        if given < hypotheses:
-            # a start turned about a principal axis must explain the depth clearly better than
-            # the given ones: about a true symmetry axis the depth cannot tell them apart, and the
-            # given pose is then the only evidence of the turn (scores below the depth noise
-            # tell nothing apart, hence the floor)
-            scores[:, given:] += choice.turn_margin * scores[:, :given].amin(dim=1, keepdim=True).clamp_min(min_scale)
-        best = scores.argmin(dim=1) + hypotheses * torch.arange(num, device=R.device)
-        R, t, failed = R[best], t[best], failed[best]
+        R, t, failed = _chosen_starts(
+            starts_model, starts_observed, R, t, failed, choice, each, num, starts, keep, min_scale, coarse_points
+        )
     R, t, fine_failed = _robust_icp(
         model, observed, R, t, valid & ~failed, iterations=iterations, keep=keep, min_scale=min_scale,
         tolerance=tolerance, point_weight=fine_point_weight, visibility=_FINE_VISIBILITY,
