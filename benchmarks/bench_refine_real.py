@@ -7,11 +7,11 @@ a random direction (seeded), then refined by the methods below. The start 0° / 
 the ground truth itself: where the depth's own optimum lies from the annotated pose, the
 floor of the other rows.
 
-- ``refine_on_depth``: :func:`uni6d_tv.pose.refine_on_depth` (what the model's ``*+icp``
-  sources run), on the instance's box and its ground-truth mask as the mask probabilities;
-- ``without retry``: the same with ``axis_turns=()``, without the retry of the fits that put
-  the object where the camera saw through (from themselves turned 20° both ways about each
-  principal axis of the model points);
+- ``refine_on_depth``: :func:`uni6d_tv.pose.refine_on_depth` with its defaults, on the
+  instance's box and its ground-truth mask as the mask probabilities;
+- ``without retry``: the same with ``axis_turns=()`` (what the model's ``*+icp`` sources
+  run), without the retry of the fits that put the object where the camera saw through (from
+  themselves turned 20° both ways about each principal axis of the model points);
 - ``grid path``: the model's former path (before the refinement on full-resolution depth),
   ICP on the box's 14x14 RoI grid (nearest pixel), normals on that grid, 10 iterations, keep 0.9;
 - ``naive ICP``: plain trimmed point-to-point ICP of 2000 random masked depth pixels, 30

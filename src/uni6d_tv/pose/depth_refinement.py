@@ -381,7 +381,9 @@ def refine_on_depth(
     3. **Coarse**: ``coarse_iterations`` ICP steps from every start on ``coarse_points`` model
        points and a quarter of the observed points; the start whose result leaves the
        smallest score is kept: the visible model's trimmed depth residual, plus
-       ``correspondence_weight`` times the residual of ``correspondences``.
+       ``correspondence_weight`` times the residual of ``correspondences``. Among more than a
+       few starts (``turns``), all are scored on the coarse stage's points first and only the
+       best few on every point.
     4. **Fine**: ICP on every model point and observed point until a step moves the pose less
        than ``tolerance``, at most ``iterations`` steps; each detection stops on its own.
     5. **Retry**: a fit whose free-space violation (how far, on average over the model points
