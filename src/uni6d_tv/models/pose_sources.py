@@ -70,6 +70,10 @@ IRLS_SCALE_M = 0.005
 _SEARCH_COARSE_ITERATIONS = 5
 _CORRESPONDENCE_WEIGHT = 0.1
 _SCORE_KEEP = 0.9
+# the refinement's retry of fits that put the object where the camera saw through is left out of
+# the ``*+icp`` sources: each retried detection costs several times a refinement, and on
+# benchmarks/bench_pose.py's random weights every detection is retried
+_REFINED_AXIS_TURNS = ()
 
 
 class PoseInputs(NamedTuple):
@@ -230,7 +234,7 @@ class RefinedSource(PoseSource):
         fit = refine_on_depth(
             inputs.model_points, inputs.camera_points, inputs.mask_probs, inputs.boxes, inputs.image_index,
             start.rotations, start.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
-            observed=inputs.observed,
+            observed=inputs.observed, axis_turns=_REFINED_AXIS_TURNS,
         )  # fmt: skip
         return PoseEstimate(fit.rotations, fit.translations, start.fallback | ~fit.valid)
 
@@ -255,7 +259,7 @@ class AutoSource(PoseSource):
             abc.rotations, abc.translations, mask_threshold=MASK_THRESHOLD, min_points=MIN_FIT_PIXELS,
             turns=cube_rotations(dtype=abc.rotations.dtype, device=abc.rotations.device), recentre=False,
             coarse_iterations=_SEARCH_COARSE_ITERATIONS, correspondences=inputs.correspondences,
-            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed,
+            correspondence_weight=_CORRESPONDENCE_WEIGHT, observed=inputs.observed, axis_turns=_REFINED_AXIS_TURNS,
         )  # fmt: skip
         poses = [(e.rotations, e.translations) for e in (estimates[s] for s in self.starts_from)]
         poses.append((searched.rotations, searched.translations))
