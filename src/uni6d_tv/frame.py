@@ -435,8 +435,9 @@ def _depth_metres(depth: Any, depth_scale: Optional[float], min_depth: float, ma
             "for millimetre PNGs, 1/10000 for YCB-Video) or convert to metres first"
         )
     depth = depth.to(torch.float32)
-    if not torch.isfinite(depth).all():
-        non_finite = ~torch.isfinite(depth)
+    finite = torch.isfinite(depth)
+    if not finite.all():
+        non_finite = ~finite
         warnings.warn(
             f"depth has {int(non_finite.sum())} NaN/inf pixels; they are treated as missing (0)",
             stacklevel=3,

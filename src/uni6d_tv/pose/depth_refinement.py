@@ -518,6 +518,6 @@ def refine_on_depth(
             keep_retry = ~failed_retry
             R[rows] = torch.where(keep_retry[:, None, None], R_retry, R[rows])
             t[rows] = torch.where(keep_retry[:, None], t_retry, t[rows])
-    R = torch.where(valid[:, None, None], R, rotations.to(work))
-    t = torch.where(valid[:, None], t, translations.to(work))
+    R = torch.where(valid[:, None, None], R, R0)
+    t = torch.where(valid[:, None], t, t0)
     return RigidFit(R.to(dtype), t.to(translations.dtype), valid)
